@@ -1,0 +1,162 @@
+"""PCMLoss: the paper's eq. (6) as a TorchRL LossModule."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch.nn import functional as F
+from torchrl.objectives import LossModule
+
+from torchrl_pcm.world_model import (
+    EMBEDDING_KEY,
+    HIDDEN_KEY,
+    EncoderState,
+    PolicyConditionedWorldModel,
+)
+
+MASK_KEY = ("pcm", "mask")
+VALID_NEXT_KEY = ("pcm", "valid_next")
+
+
+class PCMLoss(LossModule):
+    """Negative log-likelihood of the dynamics plus ``lambda`` times the decoder's action NLL.
+
+    Reads a ``[B, T]`` TensorDict of episode chunks (``observation``, ``action``,
+    ``("next", "observation")``, ``("next", "reward")``, the padding mask ``("pcm", "mask")``
+    and optionally ``("pcm", "valid_next")`` for steps whose next observation is unknown, e.g.
+    D4RL timeouts). All terms are averaged over real steps only, so padding never changes the loss.
+
+    Args:
+        model: the world model (PCM or PAM).
+        action_weight: lambda, the weight of the action-reconstruction term (paper: 0.01).
+        logvar_bound_weight: weight of the log-variance bound penalty (paper's code: 0.01).
+        dynamics_loss: ``"nll"`` (Gaussian NLL, default) or ``"mse"``.
+        termination_weight: weight of the BCE of a learned termination head, when the model has one.
+
+    ``forward(td, state=None)`` takes the encoder state at the chunk's first step (``None``:
+    chunks start their episodes) and returns a TensorDict with ``loss_dynamics``,
+    ``loss_action``, ``loss_logvar_bound`` (and ``loss_termination``), the diagnostics
+    ``dynamics_mse`` and ``action_nll``, and the detached encoder state after the chunk under
+    ``("pcm", "hidden")`` / ``("pcm", "embedding")`` for truncated BPTT.
+
+    Examples:
+        >>> from torchrl_pcm.world_model import WorldModelConfig
+        >>> model = PolicyConditionedWorldModel(WorldModelConfig(obs_dim=3, act_dim=2))
+        >>> loss = PCMLoss(model)
+        >>> td = TensorDict({"observation": torch.randn(4, 5, 3), "action": torch.rand(4, 5, 2) * 2 - 1,
+        ...     ("next", "observation"): torch.randn(4, 5, 3), ("next", "reward"): torch.randn(4, 5, 1),
+        ...     ("pcm", "mask"): torch.ones(4, 5, dtype=torch.bool)}, batch_size=[4, 5])
+        >>> out = loss(td)
+        >>> sorted(k for k in out.keys() if k.startswith("loss_"))
+        ['loss_action', 'loss_dynamics', 'loss_logvar_bound']
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        observation: str = "observation"
+        action: str = "action"
+        next_observation: tuple = ("next", "observation")
+        reward: tuple = ("next", "reward")
+        terminated: tuple = ("next", "terminated")
+        mask: tuple = MASK_KEY
+        valid_next: tuple = VALID_NEXT_KEY
+
+    default_keys = _AcceptedKeys
+
+    def __init__(
+        self,
+        model: PolicyConditionedWorldModel,
+        action_weight: float = 0.01,
+        logvar_bound_weight: float = 0.01,
+        dynamics_loss: str = "nll",
+        termination_weight: float = 1.0,
+    ):
+        super().__init__()
+        if dynamics_loss not in ("nll", "mse"):
+            raise ValueError(f"dynamics_loss must be 'nll' or 'mse', got {dynamics_loss!r}")
+        if action_weight < 0:
+            raise ValueError(f"action_weight must be >= 0, got {action_weight}")
+        # stored as a plain attribute: LossModule's convert_to_functional is not needed here
+        self.model = model
+        self.action_weight = action_weight
+        self.logvar_bound_weight = logvar_bound_weight
+        self.dynamics_loss = dynamics_loss
+        self.termination_weight = termination_weight
+
+    @property
+    def in_keys(self):
+        k = self.tensor_keys
+        return [k.observation, k.action, k.next_observation, k.reward, k.mask]
+
+    @property
+    def out_keys(self):
+        return ["loss_dynamics", "loss_action", "loss_logvar_bound"]
+
+    def forward(self, tensordict: TensorDictBase, state: EncoderState | None = None) -> TensorDict:
+        k = self.tensor_keys
+        model = self.model
+        obs = tensordict.get(k.observation)
+        action = tensordict.get(k.action)
+        if obs.ndim != 3:
+            raise ValueError(
+                f"PCMLoss expects [B, T, obs_dim] chunks, got {k.observation!r} of shape {tuple(obs.shape)}"
+            )
+        mask = tensordict.get(k.mask, None)
+        mask = torch.ones(obs.shape[:2], dtype=torch.bool, device=obs.device) if mask is None else mask.bool()
+        mask = mask.reshape(obs.shape[:2])
+        valid_next = tensordict.get(k.valid_next, None)
+        dyn_mask = mask if valid_next is None else mask & valid_next.reshape(mask.shape).bool()
+
+        embeddings, last_state = model.sequence(obs, action, state)
+        pred = model.predict(obs, action, embeddings)
+        target = model.normalize_targets(
+            obs, tensordict.get(k.next_observation), tensordict.get(k.reward)
+        )
+        # zero the unusable targets first, so a zeroed or NaN next observation never reaches the loss
+        target = torch.where(dyn_mask.unsqueeze(-1), target, torch.zeros_like(target))
+        sq_err = (pred.loc - target).pow(2)
+        dyn_weight = dyn_mask.to(obs.dtype)
+        n_dyn = dyn_weight.sum().clamp_min(1.0)
+        mse = (sq_err.mean(-1) * dyn_weight).sum() / n_dyn
+        if self.dynamics_loss == "nll":
+            nll = 0.5 * (sq_err * torch.exp(-pred.logvar) + pred.logvar).mean(-1)
+            loss_dynamics = (nll * dyn_weight).sum() / n_dyn
+        else:
+            loss_dynamics = mse
+        out = {
+            "loss_dynamics": loss_dynamics,
+            "loss_logvar_bound": self.logvar_bound_weight * model.logvar_clamp.penalty(),
+            "dynamics_mse": mse.detach(),
+        }
+        weight = mask.to(obs.dtype)
+        n = weight.sum().clamp_min(1.0)
+        if model.policy_conditioned:
+            dist = model.decode(obs, embeddings)
+            margin = 1e-3 * (model.action_high - model.action_low)
+            clamped = torch.maximum(torch.minimum(action, model.action_high - margin), model.action_low + margin)
+            action_nll = -(dist.log_prob(clamped) * weight).sum() / n
+            out["loss_action"] = self.action_weight * action_nll
+            out["action_nll"] = action_nll.detach()
+        else:
+            out["loss_action"] = torch.zeros((), device=obs.device)
+        if pred.termination_logit is not None:
+            terminated = tensordict.get(k.terminated).reshape(mask.shape).to(obs.dtype)
+            bce = F.binary_cross_entropy_with_logits(
+                pred.termination_logit.squeeze(-1), terminated, reduction="none"
+            )
+            out["loss_termination"] = self.termination_weight * (bce * weight).sum() / n
+        result = TensorDict(out, batch_size=[])
+        if last_state is not None:
+            result.set(HIDDEN_KEY, last_state.hidden.detach())
+            result.set(EMBEDDING_KEY, last_state.embedding.detach())
+        return result
+
+
+def total_loss(losses: TensorDictBase) -> torch.Tensor:
+    """Sum of every ``loss_*`` entry."""
+    return sum(v for key, v in losses.items() if isinstance(key, str) and key.startswith("loss_"))
+
+
+__all__ = ["PCMLoss", "total_loss", "MASK_KEY", "VALID_NEXT_KEY"]

@@ -1,0 +1,418 @@
+"""The policy-conditioned world model (PCM) and its policy-agnostic ablation (PAM).
+
+Time indexing, used everywhere in the package: the encoder state at step ``t`` is
+``(hidden_t, embedding_t)`` and summarises the trajectory ``tau_{0:t-1}``; it never sees ``a_t``.
+At an episode start the encoder consumes a zero input from a zero hidden state. After step ``t``
+the state advances with ``(normalised s_t, a_t)``. Sequence mode (training) and step mode
+(rollouts) follow this one rule, so they agree numerically.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import NamedTuple
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+from torch.nn import functional as F
+from torchrl.modules import TanhNormal
+
+from torchrl_pcm.nn import ResidualMLP, SoftClampedLogVar
+
+CHECKPOINT_FORMAT = "torchrl-pcm/world-model"
+CHECKPOINT_VERSION = 1
+
+HIDDEN_KEY = ("pcm", "hidden")
+EMBEDDING_KEY = ("pcm", "embedding")
+
+
+@dataclasses.dataclass
+class WorldModelConfig:
+    """Architecture of a :class:`PolicyConditionedWorldModel` (defaults: the paper's appendix B).
+
+    Args:
+        obs_dim, act_dim: observation and action sizes.
+        policy_conditioned: ``False`` builds PAM, the same dynamics network without encoder/decoder.
+        hidden_size, num_layers, dropout: the dynamics residual MLP.
+        encoder_hidden_size, encoder_layers, embedding_size: the GRU policy encoder and z's size.
+        decoder_hidden_size, decoder_layers: the policy decoder p(a | s, z).
+        learned_termination: add a termination-probability head to the dynamics.
+        action_low, action_high: action bounds (the decoder's tanh-Gaussian support).
+        init_max_logvar, init_min_logvar: initial soft bounds of the predicted log-variance.
+    """
+
+    obs_dim: int
+    act_dim: int
+    policy_conditioned: bool = True
+    hidden_size: int = 200
+    num_layers: int = 4
+    dropout: float = 0.1
+    encoder_hidden_size: int = 128
+    encoder_layers: int = 3
+    embedding_size: int = 128
+    decoder_hidden_size: int = 200
+    decoder_layers: int = 4
+    learned_termination: bool = False
+    action_low: list[float] | float = -1.0
+    action_high: list[float] | float = 1.0
+    init_max_logvar: float = 0.5
+    init_min_logvar: float = -10.0
+
+    def __post_init__(self):
+        for name in ("obs_dim", "act_dim", "hidden_size", "num_layers", "encoder_hidden_size",
+                     "encoder_layers", "embedding_size", "decoder_hidden_size", "decoder_layers"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"WorldModelConfig.{name} must be a positive int, got {value!r}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"WorldModelConfig.dropout must be in [0, 1), got {self.dropout}")
+
+
+class EncoderState(NamedTuple):
+    """The policy encoder's recurrent state: GRU hidden ``[*B, layers, H]`` and z ``[*B, E]``."""
+
+    hidden: torch.Tensor
+    embedding: torch.Tensor
+
+
+class DynamicsPrediction(NamedTuple):
+    """Gaussian over normalised ``[delta observation, reward]``, plus a termination logit."""
+
+    loc: torch.Tensor
+    logvar: torch.Tensor
+    termination_logit: torch.Tensor | None
+
+
+class PolicyEncoder(nn.Module):
+    """GRU over ``(normalised s_{t-1}, a_{t-1})`` with a residual connection and LayerNorm."""
+
+    def __init__(self, in_dim: int, hidden_size: int, num_layers: int, embedding_size: int):
+        super().__init__()
+        self.input_layer = nn.Linear(in_dim, hidden_size)
+        self.gru = nn.GRU(hidden_size, hidden_size, num_layers, batch_first=True)
+        self.norm = nn.LayerNorm(hidden_size)
+        self.output_layer = nn.Linear(hidden_size, embedding_size)
+
+    def forward(self, inputs: torch.Tensor, hidden: torch.Tensor):
+        """inputs ``[N, T, in_dim]``, hidden ``[layers, N, H]`` -> z ``[N, T, E]``, last hidden."""
+        e = F.silu(self.input_layer(inputs))
+        g, last = self.gru(e, hidden)
+        return self.output_layer(self.norm(e + g)), last
+
+
+class PolicyConditionedWorldModel(TensorDictModuleBase):
+    """Dynamics ``T(s_{t+1}, r_t | s_t, a_t, z_t)`` with a recurrent policy encoder ``z_t = q(tau_{0:t-1})``.
+
+    Observations are normalised with dataset statistics held as buffers; the dynamics predicts a
+    Gaussian over the normalised ``[delta observation, reward]``. With
+    ``config.policy_conditioned=False`` it is PAM: no encoder, no decoder, and ``state`` is ``None``.
+
+    Called on a TensorDict it runs one step (mean prediction): reads ``"observation"``,
+    ``"action"`` and, for PCM, ``("pcm", "hidden")`` / ``("pcm", "embedding")``; writes
+    ``("next", "observation")``, ``("next", "reward")`` and the advanced encoder state under
+    ``"next"``.
+
+    Examples:
+        >>> model = PolicyConditionedWorldModel(WorldModelConfig(obs_dim=3, act_dim=2))
+        >>> state = model.initial_state((4,))
+        >>> next_obs, reward, _, state = model.step(torch.zeros(4, 3), torch.zeros(4, 2), state)
+        >>> next_obs.shape, reward.shape, state.hidden.shape
+        (torch.Size([4, 3]), torch.Size([4, 1]), torch.Size([4, 3, 128]))
+    """
+
+    def __init__(self, config: WorldModelConfig, stats: Mapping | object | None = None):
+        super().__init__()
+        self.config = config
+        c = config
+        self.obs_dim, self.act_dim = c.obs_dim, c.act_dim
+        self.policy_conditioned = c.policy_conditioned
+        cond = c.embedding_size if c.policy_conditioned else 0
+        self.dynamics = ResidualMLP(
+            c.obs_dim + c.act_dim, 2 * (c.obs_dim + 1) + int(c.learned_termination),
+            c.hidden_size, c.num_layers, c.dropout, cond_dim=cond,
+        )
+        self.logvar_clamp = SoftClampedLogVar(c.obs_dim + 1, c.init_max_logvar, c.init_min_logvar)
+        if c.policy_conditioned:
+            self.encoder = PolicyEncoder(
+                c.obs_dim + c.act_dim, c.encoder_hidden_size, c.encoder_layers, c.embedding_size
+            )
+            self.decoder = ResidualMLP(
+                c.obs_dim, 2 * c.act_dim, c.decoder_hidden_size, c.decoder_layers, c.dropout,
+                cond_dim=c.embedding_size,
+            )
+        else:
+            self.encoder = None
+            self.decoder = None
+        self.register_buffer("action_low", _as_vector(c.action_low, c.act_dim, "action_low"))
+        self.register_buffer("action_high", _as_vector(c.action_high, c.act_dim, "action_high"))
+        if not bool((self.action_low < self.action_high).all()):
+            raise ValueError("action_low must be below action_high in every dimension")
+        for name, dim, fill in (
+            ("obs_mean", c.obs_dim, 0.0), ("obs_std", c.obs_dim, 1.0),
+            ("delta_mean", c.obs_dim, 0.0), ("delta_std", c.obs_dim, 1.0),
+            ("reward_mean", 1, 0.0), ("reward_std", 1, 1.0),
+            ("obs_low", c.obs_dim, -float("inf")), ("obs_high", c.obs_dim, float("inf")),
+        ):
+            self.register_buffer(name, torch.full((dim,), fill))
+        if stats is not None:
+            self.set_normalization(stats)
+        keys = ["observation", "action"] + ([HIDDEN_KEY, EMBEDDING_KEY] if self.policy_conditioned else [])
+        self.in_keys = keys
+        self.out_keys = [("next", "observation"), ("next", "reward")] + (
+            [("next", *HIDDEN_KEY), ("next", *EMBEDDING_KEY)] if self.policy_conditioned else []
+        ) + ([("next", "terminated")] if c.learned_termination else [])
+
+    # ------------------------------------------------------------------ normalisation
+    def set_normalization(self, stats: Mapping | object) -> None:
+        """Copy dataset statistics into the buffers.
+
+        ``stats`` is a mapping or an object with ``obs_mean``, ``obs_std``, ``delta_mean``,
+        ``delta_std``, ``reward_mean``, ``reward_std`` and optionally ``obs_min``/``obs_max``.
+        """
+        def get(name):
+            return stats.get(name) if isinstance(stats, Mapping) else getattr(stats, name, None)
+
+        for name, buffer_name in (
+            ("obs_mean", "obs_mean"), ("obs_std", "obs_std"), ("delta_mean", "delta_mean"),
+            ("delta_std", "delta_std"), ("reward_mean", "reward_mean"),
+            ("reward_std", "reward_std"), ("obs_min", "obs_low"), ("obs_max", "obs_high"),
+        ):
+            value = get(name)
+            if value is None:
+                if name in ("obs_min", "obs_max"):
+                    continue
+                raise KeyError(f"normalisation statistics lack {name!r}")
+            buffer = getattr(self, buffer_name)
+            value = torch.as_tensor(value, dtype=buffer.dtype, device=buffer.device).reshape(-1)
+            if value.shape != buffer.shape:
+                raise ValueError(
+                    f"statistic {name!r} has shape {tuple(value.shape)}, expected {tuple(buffer.shape)}"
+                )
+            if name.endswith("std") and not bool((value > 0).all()):
+                raise ValueError(f"statistic {name!r} must be positive, got {value.tolist()}")
+            buffer.copy_(value)
+
+    def normalize_obs(self, obs: torch.Tensor) -> torch.Tensor:
+        return (obs - self.obs_mean) / self.obs_std
+
+    def normalize_targets(self, obs: torch.Tensor, next_obs: torch.Tensor, reward: torch.Tensor):
+        """Normalised ``[delta observation, reward]`` regression target."""
+        delta = (next_obs - obs - self.delta_mean) / self.delta_std
+        return torch.cat([delta, (reward - self.reward_mean) / self.reward_std], dim=-1)
+
+    # ------------------------------------------------------------------ encoder
+    def initial_state(self, batch_shape: Sequence[int] | torch.Size = ()) -> EncoderState | None:
+        """Encoder state at an episode start (``None`` for PAM)."""
+        if not self.policy_conditioned:
+            return None
+        batch_shape = torch.Size(batch_shape)
+        c = self.config
+        ref = self.action_low
+        inputs = torch.zeros(1, 1, c.obs_dim + c.act_dim, device=ref.device, dtype=ref.dtype)
+        hidden = torch.zeros(c.encoder_layers, 1, c.encoder_hidden_size, device=ref.device, dtype=ref.dtype)
+        z, last = self.encoder(inputs, hidden)
+        hidden = last.transpose(0, 1).reshape(c.encoder_layers, c.encoder_hidden_size)
+        return EncoderState(
+            hidden.expand(*batch_shape, *hidden.shape).clone(),
+            z.reshape(-1).expand(*batch_shape, c.embedding_size).clone(),
+        )
+
+    def encoder_inputs(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return torch.cat([self.normalize_obs(obs), action], dim=-1)
+
+    def advance(self, state: EncoderState | None, obs: torch.Tensor, action: torch.Tensor):
+        """Advance the encoder state by one real or imagined ``(s_t, a_t)``; any batch dims."""
+        if state is None:
+            return None
+        batch = obs.shape[:-1]
+        inputs = self.encoder_inputs(obs, action).reshape(-1, 1, self.obs_dim + self.act_dim)
+        hidden = state.hidden.reshape(-1, *state.hidden.shape[-2:]).transpose(0, 1).contiguous()
+        z, last = self.encoder(inputs, hidden)
+        return EncoderState(
+            last.transpose(0, 1).reshape(*batch, *state.hidden.shape[-2:]),
+            z.reshape(*batch, -1),
+        )
+
+    def sequence(self, obs: torch.Tensor, action: torch.Tensor, state: EncoderState | None = None):
+        """Embeddings for a chunk ``[B, T]`` and the state after it (truncated BPTT / training).
+
+        Args:
+            obs, action: ``[B, T, obs_dim]`` and ``[B, T, act_dim]``.
+            state: encoder state at the chunk's first step, batch ``[B]``; ``None`` means the chunk
+                starts its episodes.
+
+        Returns:
+            ``(embeddings [B, T, E], state after the chunk)``; ``(None, None)`` for PAM.
+        """
+        if not self.policy_conditioned:
+            return None, None
+        B = obs.shape[0]
+        state = self.initial_state((B,)) if state is None else EncoderState(*state)
+        hidden = state.hidden.transpose(0, 1).contiguous()
+        z, last = self.encoder(self.encoder_inputs(obs, action), hidden)
+        embeddings = torch.cat([state.embedding.unsqueeze(1), z[:, :-1]], dim=1)
+        return embeddings, EncoderState(last.transpose(0, 1), z[:, -1])
+
+    # ------------------------------------------------------------------ dynamics / decoder
+    def predict(self, obs: torch.Tensor, action: torch.Tensor, embedding: torch.Tensor | None):
+        """The dynamics head on normalised inputs: a :class:`DynamicsPrediction`."""
+        out = self.dynamics(torch.cat([self.normalize_obs(obs), action], dim=-1), embedding)
+        d = self.obs_dim + 1
+        logit = out[..., 2 * d:] if self.config.learned_termination else None
+        return DynamicsPrediction(out[..., :d], self.logvar_clamp(out[..., d:2 * d]), logit)
+
+    def decode(self, obs: torch.Tensor, embedding: torch.Tensor) -> TanhNormal:
+        """The policy decoder ``p(a | s, z)`` as a TorchRL ``TanhNormal`` inside the action bounds."""
+        if self.decoder is None:
+            raise RuntimeError("PAM (policy_conditioned=False) has no policy decoder")
+        loc, raw_scale = self.decoder(self.normalize_obs(obs), embedding).chunk(2, dim=-1)
+        scale = F.softplus(raw_scale) + 1e-4
+        return TanhNormal(loc, scale, low=self.action_low, high=self.action_high)
+
+    def step(
+        self,
+        obs: torch.Tensor,
+        action: torch.Tensor,
+        state: EncoderState | None,
+        sample: bool = False,
+        generator: torch.Generator | None = None,
+    ):
+        """One imagined step for any leading batch dims.
+
+        Returns:
+            ``(next_obs, reward [..., 1], termination_probability or None, next_state)``.
+        """
+        pred = self.predict(obs, action, None if state is None else state.embedding)
+        loc = pred.loc
+        if sample:
+            noise = torch.randn(loc.shape, generator=generator, device=loc.device, dtype=loc.dtype)
+            loc = loc + noise * (0.5 * pred.logvar).exp()
+        next_obs = obs + loc[..., : self.obs_dim] * self.delta_std + self.delta_mean
+        reward = loc[..., self.obs_dim:] * self.reward_std + self.reward_mean
+        term = None if pred.termination_logit is None else torch.sigmoid(pred.termination_logit)
+        return next_obs, reward, term, self.advance(state, obs, action)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        state = None
+        if self.policy_conditioned:
+            state = EncoderState(tensordict.get(HIDDEN_KEY), tensordict.get(EMBEDDING_KEY))
+        next_obs, reward, term, next_state = self.step(
+            tensordict.get("observation"), tensordict.get("action"), state
+        )
+        tensordict.set(("next", "observation"), next_obs)
+        tensordict.set(("next", "reward"), reward)
+        if next_state is not None:
+            tensordict.set(("next", *HIDDEN_KEY), next_state.hidden)
+            tensordict.set(("next", *EMBEDDING_KEY), next_state.embedding)
+        if term is not None:
+            tensordict.set(("next", "terminated"), term > 0.5)
+        return tensordict
+
+    # ------------------------------------------------------------------ persistence
+    def checkpoint_dict(self) -> dict:
+        """Everything needed to rebuild the model: format tags, config, weights, buffers."""
+        from torchrl_pcm import __version__
+
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "format_version": CHECKPOINT_VERSION,
+            "package_version": __version__,
+            "config": dataclasses.asdict(self.config),
+            "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()},
+        }
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the model atomically (temporary file, then rename)."""
+        return atomic_torch_save(self.checkpoint_dict(), path)
+
+    @classmethod
+    def from_checkpoint_dict(cls, payload: Mapping, source: str = "<dict>"):
+        if "model" in payload and isinstance(payload["model"], Mapping):  # a trainer checkpoint
+            payload = payload["model"]
+        if payload.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(
+                f"{source} is not a torchrl-pcm world-model checkpoint "
+                f"(format {payload.get('format')!r}, expected {CHECKPOINT_FORMAT!r})"
+            )
+        if payload.get("format_version") != CHECKPOINT_VERSION:
+            raise ValueError(
+                f"{source} has checkpoint format version {payload.get('format_version')!r} "
+                f"(written by torchrl-pcm {payload.get('package_version')}); this version reads "
+                f"format version {CHECKPOINT_VERSION}"
+            )
+        try:
+            config = WorldModelConfig(**payload["config"])
+            model = cls(config)
+            model.load_state_dict(payload["state_dict"])
+        except (TypeError, KeyError, RuntimeError, ValueError) as err:
+            raise ValueError(f"{source}: checkpoint does not match this model class: {err}") from err
+        return model
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, map_location=None) -> PolicyConditionedWorldModel:
+        """Load a model saved by :meth:`save` (or a trainer checkpoint).
+
+        Raises:
+            FileNotFoundError: no such file.
+            ValueError: the file is corrupt, not a checkpoint, or of an incompatible version;
+                the message names the file.
+
+        Examples:
+            >>> import tempfile, os
+            >>> model = PolicyConditionedWorldModel(WorldModelConfig(obs_dim=3, act_dim=1))
+            >>> path = model.save(os.path.join(tempfile.mkdtemp(), "model.pt"))
+            >>> PolicyConditionedWorldModel.load(path).config == model.config
+            True
+        """
+        payload = read_checkpoint(path)
+        model = cls.from_checkpoint_dict(payload, source=str(path))
+        if map_location is not None:
+            model = model.to(map_location)
+        return model
+
+
+def read_checkpoint(path: str | os.PathLike) -> dict:
+    """``torch.load`` with errors that name the file and the problem."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint file not found: {path}")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises many types for a damaged file
+        raise ValueError(f"{path} is corrupt or not a torchrl-pcm checkpoint: {err}") from err
+    if not isinstance(payload, dict):
+        raise ValueError(f"{path} is not a torchrl-pcm checkpoint (holds a {type(payload).__name__})")
+    return payload
+
+
+def atomic_torch_save(obj, path: str | os.PathLike) -> Path:
+    """``torch.save`` to a temporary file in the same folder, then rename over ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def _as_vector(value, dim: int, name: str) -> torch.Tensor:
+    t = torch.as_tensor(value, dtype=torch.float32).reshape(-1)
+    if t.numel() == 1:
+        t = t.expand(dim).clone()
+    if t.shape != (dim,):
+        raise ValueError(f"{name} must be a scalar or have {dim} entries, got {t.numel()}")
+    return t
