@@ -10,6 +10,9 @@ import torch
 
 REPO = Path(__file__).resolve().parents[1]
 
+# The suite's models are tiny: extra threads only add contention on a shared 2-core machine.
+torch.set_num_threads(1)
+
 
 def find_zoo() -> Path | None:
     """The shared zoo: $TORCHRL_PCM_ZOO, else ``../shared/zoo`` beside the repository."""
