@@ -234,3 +234,11 @@ def test_encoder_state_is_a_named_tuple(model):
     assert isinstance(state, EncoderState)
     hidden, embedding = state
     assert hidden is state.hidden and embedding is state.embedding
+
+
+def test_env_id_and_initial_observations_travel_with_the_checkpoint(model, tmp_path):
+    model.env_id = "Hopper-v5"
+    model.initial_observations = torch.randn(6, OBS)
+    loaded = PolicyConditionedWorldModel.load(model.save(tmp_path / "m.pt"))
+    assert loaded.env_id == "Hopper-v5"
+    torch.testing.assert_close(loaded.initial_observations, model.initial_observations)

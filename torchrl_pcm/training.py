@@ -349,7 +349,10 @@ def build_model(dataset, policy_conditioned: bool = True, **overrides) -> Policy
         obs_dim=dataset.obs_dim, act_dim=dataset.act_dim, policy_conditioned=policy_conditioned,
         action_low=low, action_high=high, **overrides,
     )
-    return PolicyConditionedWorldModel(config, stats=dataset.stats)
+    model = PolicyConditionedWorldModel(config, stats=dataset.stats)
+    model.env_id = getattr(getattr(dataset, "info", None), "env_id", None)
+    model.initial_observations = dataset.initial_observations.clone()
+    return model
 
 
 def action_bounds(dataset) -> tuple[list[float], list[float]]:

@@ -162,6 +162,10 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
             self.register_buffer(name, torch.full((dim,), fill))
         if stats is not None:
             self.set_normalization(stats)
+        # Facts about the training data that make a saved model self-sufficient for offline OPE:
+        # which task it models (termination rule, policy specs) and where its episodes start.
+        self.env_id: str | None = None
+        self.initial_observations: torch.Tensor | None = None
         keys = ["observation", "action"] + ([HIDDEN_KEY, EMBEDDING_KEY] if self.policy_conditioned else [])
         self.in_keys = keys
         self.out_keys = [("next", "observation"), ("next", "reward")] + (
@@ -325,6 +329,9 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
             "package_version": __version__,
             "config": dataclasses.asdict(self.config),
             "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()},
+            "env_id": self.env_id,
+            "initial_observations": None if self.initial_observations is None
+            else self.initial_observations.detach().cpu(),
         }
 
     def save(self, path: str | os.PathLike) -> Path:
@@ -350,6 +357,8 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
             config = WorldModelConfig(**payload["config"])
             model = cls(config)
             model.load_state_dict(payload["state_dict"])
+            model.env_id = payload.get("env_id")
+            model.initial_observations = payload.get("initial_observations")
         except (TypeError, KeyError, RuntimeError, ValueError) as err:
             raise ValueError(f"{source}: checkpoint does not match this model class: {err}") from err
         return model
