@@ -1,0 +1,62 @@
+"""Test helpers: an independent numpy implementation of the mlp-policy/1 format."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+def numpy_policy(json_path: Path):
+    """Return f(obs: np.ndarray[..., obs_dim]) -> np.ndarray[..., act_dim] following the README."""
+    meta = json.loads(Path(json_path).read_text())
+    arrays = dict(np.load(Path(json_path).with_suffix(".npz")))
+
+    def f(obs):
+        x = np.asarray(obs, dtype=np.float32)
+        norm = meta.get("obs_norm")
+        if norm:
+            mean = arrays[norm["mean"]].astype(np.float32)
+            var = arrays[norm["var"]].astype(np.float32)
+            x = np.clip((x - mean) / np.sqrt(var + np.float32(norm["epsilon"])), -norm["clip"], norm["clip"])
+        for layer in meta["layers"]:
+            x = np.einsum("...i,oi->...o", x, arrays[layer["weight"]].astype(np.float32))
+            x = (x + arrays[layer["bias"]]).astype(np.float32)
+            act = layer["activation"]
+            if act == "relu":
+                x = np.maximum(x, 0.0)
+            elif act == "tanh":
+                x = np.tanh(x)
+            elif act == "clip":
+                x = np.clip(x, -1.0, 1.0)
+            else:
+                raise AssertionError(act)
+        return x
+
+    return f, meta
+
+
+def write_policy(directory: Path, name: str = "p", obs_dim: int = 4, act_dim: int = 2,
+                 hidden: int = 5, activations=("tanh", "clip"), obs_norm: bool = True, seed: int = 0,
+                 **overrides) -> Path:
+    """Write a small random mlp-policy/1 policy; overrides replace top-level JSON keys."""
+    rng = np.random.default_rng(seed)
+    dims = [obs_dim] + [hidden] * (len(activations) - 1) + [act_dim]
+    arrays, layers = {}, []
+    for i, act in enumerate(activations):
+        arrays[f"l{i}.w"] = rng.standard_normal((dims[i + 1], dims[i])).astype(np.float32)
+        arrays[f"l{i}.b"] = rng.standard_normal(dims[i + 1]).astype(np.float32)
+        layers.append({"weight": f"l{i}.w", "bias": f"l{i}.b", "activation": act})
+    meta = {"format": "mlp-policy/1", "name": name, "env_id": "Test-v0", "obs_dim": obs_dim,
+            "act_dim": act_dim, "layers": layers, "output_range": [-1.0, 1.0], "time_feature": None,
+            "obs_norm": None}
+    if obs_norm:
+        arrays["m"] = rng.standard_normal(obs_dim).astype(np.float32)
+        arrays["v"] = rng.uniform(0.5, 2.0, obs_dim).astype(np.float32)
+        meta["obs_norm"] = {"mean": "m", "var": "v", "epsilon": 1e-8, "clip": 2.0}
+    meta.update(overrides)
+    directory.mkdir(parents=True, exist_ok=True)
+    np.savez(directory / f"{name}.npz", **arrays)
+    (directory / f"{name}.json").write_text(json.dumps(meta))
+    return directory / f"{name}.json"

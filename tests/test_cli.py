@@ -1,0 +1,89 @@
+"""The torchrl-pcm command line, run in-process as a user would run it."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from torchrl_pcm.cli import build_parser, main
+from torchrl_pcm.world_model import PolicyConditionedWorldModel
+
+TINY_TRAIN = ["--max-updates", "30", "--batch-episodes", "4", "--chunk-len", "20", "--eval-every", "10",
+              "--quiet", "--logger", "none"]
+
+
+@pytest.fixture(scope="module")
+def dataset_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "data"
+    assert main(["collect", "--env", "Hopper-v5", "--policy", "builtin:hopper_ars_010",
+                 "--policy", "random@rand", "--episodes", "3", "--max-steps", "60", "--out", str(out),
+                 "--quiet"]) == 0
+    return out
+
+
+def test_every_flag_is_documented():
+    parser = build_parser()
+    subparsers = next(a for a in parser._actions if a.dest == "command").choices
+    assert {"collect", "true-value", "train", "quickstart"} <= set(subparsers)
+    for name, sub in subparsers.items():
+        for action in sub._actions:
+            assert action.help, f"{name} {action.option_strings} has no help text"
+
+
+def test_collect_then_train_pcm_and_pam(dataset_dir, tmp_path):
+    from torchrl_pcm.data import TrajectoryDataset
+
+    ds = TrajectoryDataset.load(dataset_dir)
+    assert ds.num_episodes == 6 and ds.policy_names == ["hopper_ars_010", "rand"]
+    for flag, conditioned in (([], True), (["--pam"], False)):
+        out = tmp_path / f"model{len(flag)}.pt"
+        assert main(["train", "--data", str(dataset_dir), "--out", str(out), *flag, *TINY_TRAIN]) == 0
+        model = PolicyConditionedWorldModel.load(out).eval()
+        assert model.policy_conditioned is conditioned and model.env_id == "Hopper-v5"
+        state = model.initial_state((2,))
+        obs = model.initial_observations[:2]
+        next_obs, reward, _, _ = model.step(obs, torch.zeros(2, 3), state)
+        assert torch.isfinite(next_obs).all() and torch.isfinite(reward).all()
+        again = PolicyConditionedWorldModel.load(model.save(tmp_path / "again.pt")).eval()
+        torch.testing.assert_close(again.step(obs, torch.zeros(2, 3), again.initial_state((2,)))[0],
+                                   next_obs, rtol=0, atol=0)
+        assert (tmp_path / f"model{len(flag)}" / "last.pt").exists()
+
+
+def test_train_resume_continues_the_run(dataset_dir, tmp_path):
+    out = tmp_path / "m.pt"
+    assert main(["train", "--data", str(dataset_dir), "--out", str(out), *TINY_TRAIN]) == 0
+    args = ["train", "--data", str(dataset_dir), "--out", str(out), "--resume", str(tmp_path / "m" / "last.pt"),
+            "--max-updates", "40", "--quiet", "--logger", "none"]
+    assert main(args) == 0
+    payload = torch.load(tmp_path / "m" / "last.pt", weights_only=True)
+    assert payload["updates"] == 40
+
+
+def test_true_value_writes_json(tmp_path):
+    out = tmp_path / "truth.json"
+    assert main(["true-value", "--env", "Hopper-v5", "--policy", "zero", "--episodes", "2",
+                 "--max-steps", "30", "--json", str(out), "--quiet"]) == 0
+    payload = json.loads(out.read_text())
+    assert set(payload) == {"zero"}
+    assert {"value", "stderr", "ci_low", "ci_high", "returns"} <= set(payload["zero"])
+    assert len(payload["zero"]["returns"]) == 2
+
+
+def test_errors_name_the_problem(dataset_dir, tmp_path, capsys):
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(b"garbage")
+    assert main(["train", "--data", str(dataset_dir), "--out", str(tmp_path / "x.pt"),
+                 "--resume", str(corrupt), "--quiet"]) == 2
+    assert "corrupt.pt" in capsys.readouterr().err
+    assert main(["train", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "x.pt"), "--quiet"]) == 2
+    assert "nope" in capsys.readouterr().err
+    assert main(["collect", "--env", "Hopper-v5", "--policy", "builtin:no_such_policy", "--out",
+                 str(tmp_path / "d"), "--quiet"]) == 2
+    assert "no_such_policy" in capsys.readouterr().err
+    # an existing dataset is never overwritten without --overwrite
+    assert main(["collect", "--env", "Hopper-v5", "--policy", "zero", "--episodes", "1", "--max-steps", "5",
+                 "--out", str(dataset_dir), "--quiet"]) == 2
+    assert str(dataset_dir) in capsys.readouterr().err
