@@ -1,0 +1,280 @@
+"""TrajectoryDataset: validation, episodes, stats, split, sampling, save/load, layout adapters."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, ReplayBuffer, TensorDictReplayBuffer
+
+from tests.data.helpers import d4rl_layout, minari_layout, transitions
+from torchrl_pcm.data import DatasetInfo, TrajectoryDataset
+
+LENGTHS = [4, 7, 2, 5, 3]
+
+
+@pytest.fixture
+def td():
+    return transitions(LENGTHS, terminated_last=[True, False, True, False, True], policy_ids=[0, 0, 1, 1, 1])
+
+
+@pytest.fixture
+def ds(td):
+    return TrajectoryDataset(td, info=DatasetInfo(env_id="Synthetic-v0", policy_names=["a", "b"]))
+
+
+def test_episode_views(ds, td):
+    assert len(ds) == sum(LENGTHS) and ds.num_episodes == 5
+    starts = torch.cumsum(torch.tensor([0] + LENGTHS[:-1]), 0)
+    assert ds.episode_bounds.tolist() == [[int(s), n] for s, n in zip(starts, LENGTHS)]
+    torch.testing.assert_close(ds.initial_observations, td["observation"][starts])
+    assert ds.episode_policy_ids.tolist() == [0, 0, 1, 1, 1]
+    assert ds.data["pcm", "valid_next"].all()
+
+
+def test_episodes_padding_and_mask(ds, td):
+    b = ds.episodes([1, 2])
+    assert b.batch_size == torch.Size([2, 7])
+    mask = b["pcm", "mask"]
+    assert mask.dtype == torch.bool and mask.sum(-1).tolist() == [7, 2]
+    assert not mask[1, 2:].any()
+    rows = td[td["episode"] == 2]
+    torch.testing.assert_close(b["observation"][1, :2], rows["observation"])
+    torch.testing.assert_close(b["next", "reward"][1, :2], rows["next", "reward"])
+    assert (b["observation"][1, 2:] == 0).all()
+    for key in ("action", ("next", "observation"), ("next", "terminated"), ("pcm", "valid_next"), "policy_id"):
+        assert key in b.keys(include_nested=True)
+    assert b["policy_id"][1, 0].item() == 1
+    assert ds.episodes([2]).batch_size == torch.Size([1, 2])  # padded only to the longest selected
+    assert ds.episodes().batch_size == torch.Size([5, 7])
+
+
+def test_sample_whole_and_chunks(ds):
+    g = torch.Generator().manual_seed(0)
+    b = ds.sample_episodes(3, generator=g)
+    assert b.batch_size == torch.Size([3, 7])
+    assert sorted(b["pcm", "episode_index"][:, 0].tolist()) == sorted(set(b["pcm", "episode_index"][:, 0].tolist()))
+    c = ds.sample_episodes(5, chunk_len=3, generator=torch.Generator().manual_seed(1))
+    assert c.batch_size == torch.Size([5, 3])
+    lengths = torch.tensor(LENGTHS)
+    for i in range(5):
+        e = int(c["pcm", "episode_index"][i, 0])
+        t = c["pcm", "t"][i]
+        assert torch.equal(t, t[0] + torch.arange(3))
+        assert t[0] <= max(LENGTHS[e] - 3, 0)
+        assert torch.equal(c["pcm", "mask"][i], t < lengths[e])
+        ref = ds.episodes([e])["observation"][0]
+        m = c["pcm", "mask"][i]
+        torch.testing.assert_close(c["observation"][i][m], ref[t[m]])
+    again = ds.sample_episodes(5, chunk_len=3, generator=torch.Generator().manual_seed(1))
+    assert torch.equal(again["observation"], c["observation"])
+    seen = torch.cat([x["pcm", "episode_index"][:, 0] for x in ds.iter_episodes(2, generator=g)])
+    assert sorted(seen.tolist()) == [0, 1, 2, 3, 4]
+
+
+def test_stats_match_independent_computation(ds, td):
+    s = ds.stats
+    obs = td["observation"].double()
+    torch.testing.assert_close(s.obs_mean, obs.mean(0).float())
+    torch.testing.assert_close(s.obs_std, obs.std(0, unbiased=False).float())
+    delta = (td["next", "observation"] - td["observation"]).double()
+    torch.testing.assert_close(s.delta_mean, delta.mean(0).float())
+    torch.testing.assert_close(s.reward_std, td["next", "reward"].double().std(0, unbiased=False).float())
+    torch.testing.assert_close(s.obs_min, td["observation"].min(0).values)
+    torch.testing.assert_close(s.obs_max, td["observation"].max(0).values)
+    # constant feature: std floored at eps, not zero
+    td2 = td.clone()
+    td2["observation"][:, 0] = 1.0
+    assert TrajectoryDataset(td2).stats.obs_std[0].item() == pytest.approx(1e-6)
+    assert json.loads(json.dumps(s.to_dict()))["eps"] == s.eps
+
+
+def test_split_by_episode_seeded(td):
+    big = transitions([3] * 20, seed=1)
+    ds = TrajectoryDataset(big)
+    train, hold = ds.split(0.25, seed=0)
+    assert (train.num_episodes, hold.num_episodes) == (15, 5)
+    tr, ho = set(train.episode_ids.tolist()), set(hold.episode_ids.tolist())
+    assert tr.isdisjoint(ho) and tr | ho == set(range(20))
+    assert len(train) + len(hold) == len(ds)
+    assert hold.episode_ids.tolist() == ds.split(0.25, seed=0)[1].episode_ids.tolist()
+    assert hold.episode_ids.tolist() != ds.split(0.25, seed=1)[1].episode_ids.tolist()
+    small = TrajectoryDataset(transitions([2, 2], seed=2))
+    a, b = small.split(0.01)
+    assert (a.num_episodes, b.num_episodes) == (1, 1)
+    with pytest.raises(ValueError, match="at least 2 episodes"):
+        TrajectoryDataset(transitions([2])).split()
+
+
+def test_save_load_roundtrip(ds, tmp_path):
+    target = tmp_path / "data"
+    ds.save(target)
+    loaded = TrajectoryDataset.load(target)
+    assert loaded.info == ds.info and loaded.info.policy_names == ["a", "b"]
+    for key in ds.data.keys(include_nested=True, leaves_only=True):
+        assert torch.equal(loaded.data[key], ds.data[key]), key
+    assert loaded.episode_bounds.tolist() == ds.episode_bounds.tolist()
+    with pytest.raises(FileExistsError, match="not empty"):
+        ds.save(target)
+    sub = ds.subset([0])
+    sub.save(target, overwrite=True)
+    assert TrajectoryDataset.load(target).num_episodes == 1
+    # no temporary directories left beside the target
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["data"]
+
+
+def test_load_rejects_non_dataset(tmp_path):
+    (tmp_path / "x.txt").write_text("hi")
+    with pytest.raises(FileNotFoundError, match=str(tmp_path)):
+        TrajectoryDataset.load(tmp_path)
+
+
+def test_collect_info_survives_constructor_and_save(tmp_path):
+    from tests.data.helpers import linear_policy
+    from torchrl_pcm.data import collect
+
+    td = collect("Pendulum-v1", {"p": linear_policy(3, 1, seed=0)}, episodes_per_policy=2, max_steps=6, seed=3, progress=False)
+    ds = TrajectoryDataset(td)
+    assert ds.info.env_id == "Pendulum-v1" and ds.info.seed == 3 and ds.info.source == "collect"
+    ds.save(tmp_path / "d")
+    info = TrajectoryDataset.load(tmp_path / "d").info
+    assert (info.env_id, info.policy_names, info.episodes_per_policy, info.max_steps, info.seed) == ("Pendulum-v1", ["p"], 2, 6, 3)
+    assert json.loads((tmp_path / "d" / "dataset.json").read_text())["info"]["env_id"] == "Pendulum-v1"
+
+
+# ---------------------------------------------------------------- validation errors
+def test_error_empty():
+    with pytest.raises(ValueError, match="empty"):
+        TrajectoryDataset(transitions([3])[:0])
+
+
+@pytest.mark.parametrize("key", ["action", ("next", "reward"), ("next", "observation")])
+def test_error_missing_key(td, key):
+    with pytest.raises(KeyError, match=repr(key) if isinstance(key, tuple) else f"'{key}'"):
+        TrajectoryDataset(td.exclude(key))
+
+
+def test_error_missing_done(td):
+    with pytest.raises(KeyError, match="terminated"):
+        TrajectoryDataset(td.exclude(("next", "terminated"), ("next", "done")))
+
+
+def test_error_obs_shape_mismatch(td):
+    bad = td.clone()
+    bad["next"] = bad["next"].exclude("observation")
+    bad["next", "observation"] = torch.zeros(len(td), 4)
+    with pytest.raises(ValueError, match=r"\('next', 'observation'\) has shape \[21, 4\].*\[21, 3\]"):
+        TrajectoryDataset(bad)
+
+
+def test_error_nonfinite(td):
+    bad = td.clone()
+    bad["action"][6, 1] = float("nan")
+    bad["action"][9, 0] = float("inf")
+    bad["action"][9, 1] = float("inf")
+    with pytest.raises(ValueError, match=r"'action' has 3 non-finite.*2 transition.*first at index 6"):
+        TrajectoryDataset(bad)
+    bad = td.clone()
+    bad["next", "reward"][3] = float("nan")
+    with pytest.raises(ValueError, match=r"\('next', 'reward'\).*first at index 3"):
+        TrajectoryDataset(bad)
+
+
+def test_error_float64_overflow_is_reported():
+    td = minari_layout(transitions([3, 3]))
+    td["observation"][4, 0] = 1e300
+    with pytest.raises(ValueError, match="'observation'.*index 4.*float32"):
+        TrajectoryDataset.from_minari(td)
+
+
+def test_error_episode_without_end(td):
+    bad = td.clone()
+    last_of_ep1 = 4 + 7 - 1
+    bad["next", "truncated"][last_of_ep1] = False
+    bad["next", "done"][last_of_ep1] = False
+    with pytest.raises(ValueError, match=r"without an end.*episode id\(s\) 1\b.*truncate_unfinished=True"):
+        TrajectoryDataset(bad)
+    ok = TrajectoryDataset(bad, truncate_unfinished=True)
+    assert ok.data["next", "truncated"][last_of_ep1].item() and ok.data["next", "done"][last_of_ep1].item()
+    assert ok.num_episodes == 5
+
+
+def test_error_done_inside_episode(td):
+    bad = td.clone()
+    bad["next", "terminated"][1] = True
+    bad["next", "done"][1] = True
+    with pytest.raises(ValueError, match="episode 0 has done=True at a step that is not its last"):
+        TrajectoryDataset(bad)
+
+
+# ---------------------------------------------------------------- layouts
+def test_d4rl_layout(td):
+    d4 = d4rl_layout(td)
+    ds = TrajectoryDataset.from_d4rl(d4)
+    assert ds.info.source == "d4rl" and ds.num_episodes == 5
+    assert ds.episode_lengths.tolist() == LENGTHS
+    valid = ds.data["pcm", "valid_next"]
+    done = td["next", "done"].squeeze(-1)
+    assert torch.equal(valid, ~done)
+    # the zeroed next observations are excluded from the delta statistics
+    delta = (td["next", "observation"] - td["observation"])[~done].double()
+    torch.testing.assert_close(ds.stats.delta_mean, delta.mean(0).float())
+    assert ds.episodes([0])["pcm", "valid_next"][0].tolist() == [True, True, True, False]
+    assert torch.equal(ds.data["next", "terminated"], td["next", "terminated"])
+    # a dataset cut mid-episode: the last episode is marked truncated by default
+    cut = TrajectoryDataset.from_d4rl(d4[:-1])
+    assert cut.num_episodes == 5 and cut.data["next", "truncated"][-1].item()
+    assert cut.data["pcm", "valid_next"][-1].item()  # its next observation is real
+
+
+def test_minari_layout(td):
+    mi = minari_layout(td)
+    ds = TrajectoryDataset.from_minari(mi)
+    assert ds.info.source == "minari"
+    for key in ("observation", "action", ("next", "observation"), ("next", "reward")):
+        assert ds.data[key].dtype == torch.float32
+    torch.testing.assert_close(ds.data["observation"], td["observation"])
+    assert ds.data["pcm", "valid_next"].all()
+    assert "info" not in ds.data.keys() and "index" not in ds.data.keys()
+    assert ds.episode_ids.tolist() == [0, 1, 2, 3, 4]
+    with pytest.raises(KeyError, match="episode"):
+        TrajectoryDataset.from_minari(mi.exclude("episode"))
+
+
+def test_episode_key_groups_interleaved_rows():
+    a = transitions([3, 3], episode_ids=[7, 9], seed=4)
+    order = torch.tensor([0, 3, 1, 4, 2, 5])  # two envs written alternately
+    ds = TrajectoryDataset(a[order])
+    assert ds.episode_ids.tolist() == [7, 9] and ds.episode_lengths.tolist() == [3, 3]
+    torch.testing.assert_close(ds.data["observation"], a["observation"])
+
+
+def test_replay_buffer_adapters(td):
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100))
+    rb.extend(td)
+    ds = TrajectoryDataset.from_replay_buffer(rb)
+    assert ds.info.source == "replay_buffer" and ds.num_episodes == 5
+    torch.testing.assert_close(ds.data["observation"], td["observation"])
+    rb2 = ReplayBuffer(storage=LazyTensorStorage(100))
+    rb2.extend(td.exclude("episode"))
+    assert TrajectoryDataset.from_replay_buffer(rb2).episode_lengths.tolist() == LENGTHS
+    # a ring buffer that wrapped around is read oldest first
+    ring = TensorDictReplayBuffer(storage=LazyTensorStorage(15))
+    ring.extend(td)
+    got = TrajectoryDataset.from_replay_buffer(ring, truncate_unfinished=True)
+    assert len(got) == 15
+    torch.testing.assert_close(got.data["observation"], td["observation"][-15:])
+    with pytest.raises(ValueError, match="empty"):
+        TrajectoryDataset.from_replay_buffer(TensorDictReplayBuffer(storage=LazyTensorStorage(10)))
+
+
+def test_generic_without_episode_key_splits_at_done(td):
+    plain = td.exclude("episode", "policy_id")
+    plain["next"] = plain["next"].exclude("truncated", "terminated")
+    ds = TrajectoryDataset(plain)
+    assert ds.episode_lengths.tolist() == LENGTHS
+    # only `done`: counted as terminated (no way to tell a timeout)
+    assert ds.data["next", "terminated"].sum().item() == 5
+    assert isinstance(ds.data, TensorDict)
