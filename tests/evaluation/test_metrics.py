@@ -327,3 +327,19 @@ def test_summarize_constant_estimates_gives_nan_correlations():
     assert s["regret@1"] == 1.0
     with pytest.raises(DegenerateMetricError, match="true_values are constant"):
         summarize([1.0, 1.0], [0.0, 1.0])
+
+
+def test_bootstrap_normalises_by_the_full_true_range():
+    import numpy as np
+
+    from torchrl_pcm.evaluation.metrics import absolute_error, bootstrap_metric
+
+    true = np.array([0.0, 1.0, 1.01, 10.0])
+    est = np.array([1.0, 2.0, 0.0, 9.0])
+    mean, std = bootstrap_metric(absolute_error, true, est, n_resamples=300, seed=5)
+    idx = np.random.default_rng(5).integers(0, 4, size=(300, 4))
+    by_hand = [np.mean(np.abs(est[i] - true[i])) / 10.0 for i in idx if np.ptp(true[i]) > 0]
+    assert mean == pytest.approx(np.mean(by_hand))
+    assert std == pytest.approx(np.std(by_hand, ddof=1))
+    # every resample's error is bounded by the largest per-policy error over the full range
+    assert mean <= np.max(np.abs(est - true)) / 10.0

@@ -24,6 +24,7 @@ estimates. :func:`bootstrap_metric` skips resamples that raise it; :func:`summar
 
 from __future__ import annotations
 
+import inspect
 import math
 import warnings
 from collections.abc import Callable, Sequence
@@ -90,17 +91,22 @@ def _validate(true_values: ArrayLike, estimates: ArrayLike) -> tuple[np.ndarray,
     return v, w
 
 
-def _normalise(v: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    low, span = v.min(), np.ptp(v)
+def _normalise(v: np.ndarray, w: np.ndarray, value_range=None) -> tuple[np.ndarray, np.ndarray]:
+    low, high = (v.min(), v.max()) if value_range is None else map(float, value_range)
+    if not high > low:
+        raise ValueError(f"value_range must have high > low, got {value_range!r}")
+    span = high - low
     return (v - low) / span, (w - low) / span
 
 
-def absolute_error(true_values: ArrayLike, estimates: ArrayLike) -> float:
+def absolute_error(true_values: ArrayLike, estimates: ArrayLike, value_range=None) -> float:
     """Normalised absolute error: ``mean |w - v|`` after scaling both by the true range.
 
     Args:
         true_values: true value of each policy, shape ``[n]``, ``n >= 2``, not all equal.
         estimates: estimated value of each policy, shape ``[n]``.
+        value_range: ``(min V, max V)`` to normalise with instead of these values' own range
+            (:func:`bootstrap_metric` passes the full policy set's range).
 
     Returns:
         The mean absolute error in units of ``max V - min V``.
@@ -110,7 +116,7 @@ def absolute_error(true_values: ArrayLike, estimates: ArrayLike) -> float:
         0.16666666666666666
     """
     v, w = _validate(true_values, estimates)
-    vn, wn = _normalise(v, w)
+    vn, wn = _normalise(v, w, value_range)
     return float(np.mean(np.abs(wn - vn)))
 
 
@@ -160,7 +166,8 @@ def pearson_correlation(true_values: ArrayLike, estimates: ArrayLike) -> float:
 
 
 def regret_at_k(
-    true_values: ArrayLike, estimates: ArrayLike, k: int = 1, ties: str = "pessimistic"
+    true_values: ArrayLike, estimates: ArrayLike, k: int = 1, ties: str = "pessimistic",
+    value_range=None,
 ) -> float:
     """Normalised regret@k: ``max_i v_i - max_{j in top-k by estimate} v_j``.
 
@@ -175,6 +182,7 @@ def regret_at_k(
             ``"pessimistic"`` (default: worst true value first, the largest regret any tie
             order could give), ``"optimistic"`` (best true value first) or ``"first"``
             (lower index first).
+        value_range: ``(min V, max V)`` to normalise with instead of these values' own range.
 
     Returns:
         The regret as a fraction of the true range.
@@ -192,7 +200,7 @@ def regret_at_k(
         raise ValueError(f"k must be an integer in [1, {n}] (number of policies), got {k!r}")
     if ties not in _TIES:
         raise ValueError(f"ties must be one of {_TIES}, got {ties!r}")
-    vn, _ = _normalise(v, w)
+    vn, _ = _normalise(v, w, value_range)
     # np.lexsort sorts by the last key first: estimate descending, then the tie key.
     secondary = {"pessimistic": vn, "optimistic": -vn, "first": np.arange(n)}[ties]
     order = np.lexsort((secondary, -w))
@@ -210,8 +218,9 @@ def bootstrap_metric(
     """Bootstrap a metric over policies: resample policy indices with replacement.
 
     Each resample draws ``n`` indices (``n`` = number of policies) with replacement and
-    evaluates ``metric(true_values[idx], estimates[idx], **kwargs)``; normalisation uses the
-    resample's own true range. Resamples on which the metric is undefined (it raises
+    evaluates ``metric(true_values[idx], estimates[idx], **kwargs)``. Metrics that normalise
+    (those taking ``value_range``) use the full policy set's true range, so a resample that
+    happens to draw near-equal policies does not blow the normalised error up. Resamples on which the metric is undefined (it raises
     :class:`DegenerateMetricError`: constant true values, e.g. one policy drawn ``n`` times, or
     constant estimates for a correlation) are skipped. A ``RuntimeWarning`` is issued when more
     than half are skipped.
@@ -245,6 +254,8 @@ def bootstrap_metric(
     rng = np.random.default_rng(seed)
     n = v.shape[0]
     indices = rng.integers(0, n, size=(n_resamples, n))
+    if "value_range" in inspect.signature(metric).parameters and "value_range" not in kwargs:
+        kwargs = {**kwargs, "value_range": (float(v.min()), float(v.max()))}
     values = []
     for idx in indices:
         try:
