@@ -1,0 +1,208 @@
+"""Model-based off-policy evaluation: the value of policies from imagined PCM/PAM rollouts.
+
+:func:`evaluate` is the paper's Algorithm 2 made batched: every rollout of every policy runs in
+one :meth:`PCMEnv.lean_rollout <torchrl_pcm.envs.PCMEnv.lean_rollout>` (one model call per
+step for all rows), the encoder consuming each row's own imagined ``(s, a)`` history.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Mapping
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs.utils import set_exploration_type
+
+from torchrl_pcm.envs.pcm_env import NONFINITE_KEY, PCMEnv, _as_initial_observations
+from torchrl_pcm.evaluation.results import ValueEstimate
+from torchrl_pcm.world_model import PolicyConditionedWorldModel
+
+__all__ = ["evaluate", "rollout_returns", "starting_observations"]
+
+
+def rollout_returns(trajectory: TensorDictBase, gamma: float):
+    """Per-rollout returns of a trajectory ``[*B, T]``, rewards after the first done masked.
+
+    Works on both :meth:`PCMEnv.lean_rollout` output and ``env.rollout(...)`` output (where
+    TorchRL may have auto-reset finished rows: everything after a row's first done is ignored).
+
+    Args:
+        trajectory: TensorDict with ``("next", "reward")`` ``[*B, T, 1]``, ``("next", "done")`` and
+            optionally ``("next", "pcm", "nonfinite")``.
+        gamma: discount.
+
+    Returns:
+        ``(discounted [*B], undiscounted [*B], lengths [*B] int64, nonfinite [*B] bool)`` in
+        float64; ``lengths`` counts steps up to and including the first done.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({"next": {"reward": torch.ones(1, 4, 1),
+        ...     "done": torch.tensor([[[False], [True], [False], [False]]])}}, [1, 4])
+        >>> [x.tolist() for x in rollout_returns(td, 0.5)]
+        [[1.5], [2.0], [2], [False]]
+    """
+    reward = trajectory.get(("next", "reward")).squeeze(-1).double()
+    done = trajectory.get(("next", "done")).squeeze(-1)
+    before = torch.cumsum(done.long(), -1) - done.long()
+    mask = before == 0  # steps up to and including the first done
+    steps = torch.arange(reward.shape[-1], dtype=torch.float64, device=reward.device)
+    discount = torch.as_tensor(gamma, dtype=torch.float64) ** steps
+    masked = torch.where(mask, reward, torch.zeros_like(reward))
+    nonfinite = trajectory.get(("next", *NONFINITE_KEY), None)
+    if nonfinite is None:
+        bad = torch.zeros(mask.shape[:-1], dtype=torch.bool, device=mask.device)
+    else:
+        bad = (nonfinite.squeeze(-1) & mask).any(-1)
+    return (masked * discount).sum(-1), masked.sum(-1), mask.sum(-1), bad
+
+
+def starting_observations(pool: torch.Tensor, num: int, seed: int = 0) -> torch.Tensor:
+    """``num`` starts from ``pool`` ``[E, obs_dim]``, spread as evenly as possible (seeded).
+
+    Each pass over the pool is a random permutation, so with ``num == E`` every start is used
+    exactly once and with ``num < E`` no start repeats.
+
+    Examples:
+        >>> pool = torch.arange(6.0).reshape(3, 2)
+        >>> sorted(starting_observations(pool, 3)[:, 0].tolist())
+        [0.0, 2.0, 4.0]
+    """
+    g = torch.Generator().manual_seed(int(seed))
+    e = pool.shape[0]
+    reps = -(-num // e)
+    idx = torch.cat([torch.randperm(e, generator=g) for _ in range(reps)])[:num]
+    return pool[idx.to(pool.device)]
+
+
+def _chunks(names: list[str], rows_per_policy: int, max_batch_size: int, batch_policies: bool):
+    if not batch_policies:
+        return [[n] for n in names]
+    per = max(1, max_batch_size // max(rows_per_policy, 1))
+    return [names[i:i + per] for i in range(0, len(names), per)]
+
+
+def evaluate(
+    model_or_env: PolicyConditionedWorldModel | PCMEnv,
+    policies: Mapping,
+    num_rollouts: int = 10,
+    horizon: int = 1000,
+    gamma: float = 0.995,
+    seed: int = 0,
+    initial_observations=None,
+    progress: bool = True,
+    *,
+    env_id: str | None = None,
+    termination="auto",
+    sample: bool = False,
+    exploration_type=None,
+    batch_policies: bool = True,
+    max_batch_size: int = 16384,
+) -> dict[str, ValueEstimate]:
+    """Estimate each policy's value by imagined rollouts in a world model.
+
+    Every policy is rolled out ``num_rollouts`` times for up to ``horizon`` steps from the same
+    seeded starting observations (common random numbers, which sharpens comparisons). The value
+    is the mean discounted return ``sum_t gamma^t r_t`` over rollouts, counting rewards up to and
+    including each rollout's first done. Rollouts of several policies share one batched model
+    call per step (``batch_policies``), with at most ``max_batch_size`` rows per batch.
+
+    Args:
+        model_or_env: a world model (a :class:`~torchrl_pcm.envs.PCMEnv` is built with
+            ``max_steps=horizon``) or a ready ``PCMEnv`` (its termination, sampling and
+            ``max_steps`` apply).
+        policies: name -> TensorDict policy module (reads ``"observation"``, writes ``"action"``).
+        num_rollouts: rollouts per policy.
+        horizon: maximum steps per rollout.
+        gamma: discount.
+        seed: seeds the starts, the model's sampling noise and (inside a forked RNG, leaving the
+            global state untouched) stochastic policies.
+        initial_observations: pool of starts (tensor ``[E, obs_dim]`` or a TrajectoryDataset);
+            default: the env's ``initial_observations``. Starts are drawn by
+            :func:`starting_observations`.
+        progress: show a tqdm bar over imagined steps.
+        env_id, termination, sample: passed to ``PCMEnv`` when a model is given.
+        exploration_type: e.g. ``ExplorationType.DETERMINISTIC``; ``None`` keeps the caller's.
+        batch_policies: run several policies in one batched rollout.
+        max_batch_size: maximum rows per batched rollout.
+
+    Returns:
+        ``{name: ValueEstimate}`` in the order of ``policies`` (value, stderr, bootstrap CI,
+        per-rollout returns and lengths, number of rollouts stopped by a non-finite prediction).
+
+    Examples:
+        >>> # est = evaluate(model, {"ppo": load_policy("zoo/Hopper-v5/ppo.json")},
+        >>> #                initial_observations=dataset, env_id="Hopper-v5")
+        >>> # est["ppo"].value, est["ppo"].ci_low, est["ppo"].ci_high
+    """
+    from tqdm.auto import tqdm
+
+    if not isinstance(policies, Mapping) or not policies:
+        raise TypeError(
+            f"policies must be a non-empty mapping name -> policy module, got {type(policies).__name__}"
+        )
+    if int(num_rollouts) < 1 or int(horizon) < 1:
+        raise ValueError(f"num_rollouts and horizon must be >= 1, got {num_rollouts}, {horizon}")
+    if not 0.0 <= gamma <= 1.0:
+        raise ValueError(f"gamma must be in [0, 1], got {gamma}")
+    num_rollouts, horizon = int(num_rollouts), int(horizon)
+    if isinstance(model_or_env, PCMEnv):
+        env = model_or_env
+        if env.batch_size != torch.Size([]):
+            raise ValueError(
+                f"evaluate needs a PCMEnv with batch_size=() (the rollouts set the batch), got "
+                f"batch_size={list(env.batch_size)}"
+            )
+        env.set_seed(seed)
+    elif isinstance(model_or_env, PolicyConditionedWorldModel):
+        env = PCMEnv(model_or_env, initial_observations, env_id=env_id, termination=termination,
+                     max_steps=horizon, sample=sample, seed=seed)
+    else:
+        raise TypeError(
+            "model_or_env must be a PolicyConditionedWorldModel or a PCMEnv, got "
+            f"{type(model_or_env).__name__}"
+        )
+    pool, _ = _as_initial_observations(initial_observations, env.model.obs_dim)
+    pool = env.initial_observations if pool is None else pool.to(env.device)
+    if pool is None:
+        raise ValueError(
+            "no starting observations: pass initial_observations= (tensor [E, obs_dim] or a "
+            "TrajectoryDataset) to evaluate, or a PCMEnv built with initial_observations"
+        )
+    starts = starting_observations(pool, num_rollouts, seed)
+    names = [str(k) for k in policies]
+    chunks = _chunks(names, num_rollouts, max_batch_size, batch_policies)
+    returns: dict[str, tuple] = {}
+    bar = tqdm(total=len(chunks) * horizon, disable=not progress, desc="evaluate", unit="step")
+    explore = (set_exploration_type(exploration_type) if exploration_type is not None
+               else contextlib.nullcontext())
+    try:
+        devices = [env.device] if env.device.type == "cuda" else []
+        with torch.random.fork_rng(devices=devices), explore, torch.no_grad():
+            torch.manual_seed(seed)
+            for chunk in chunks:
+                start = env.initial_tensordict(observations=starts.repeat(len(chunk), 1))
+                done_steps = [0]
+
+                def tick(t, _d=done_steps):
+                    _d[0] = t + 1
+                    bar.update(1)
+
+                traj = env.lean_rollout([policies[n] for n in chunk] if len(chunk) > 1
+                                        else policies[chunk[0]], horizon, start, callback=tick)
+                bar.update(horizon - done_steps[0])
+                disc, undisc, lengths, bad = rollout_returns(traj, gamma)
+                for i, name in enumerate(chunk):
+                    s = slice(i * num_rollouts, (i + 1) * num_rollouts)
+                    returns[name] = (disc[s], undisc[s], lengths[s], bad[s])
+    finally:
+        bar.close()
+    out = {}
+    for name in names:
+        disc, undisc, lengths, bad = returns[name]
+        out[name] = ValueEstimate.from_returns(
+            name, disc.cpu().tolist(), undisc.cpu().tolist(), lengths.cpu().tolist(), gamma,
+            num_nonfinite=int(bad.sum()), seed=seed,
+        )
+    return out

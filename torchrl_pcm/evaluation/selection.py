@@ -1,0 +1,161 @@
+"""Offline policy selection: rank candidate policies by their model-estimated value."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping, Sequence
+
+from torchrl_pcm.evaluation.metrics import summarize
+from torchrl_pcm.evaluation.results import ValueEstimate
+
+__all__ = ["SelectionResult", "select"]
+
+
+@dataclasses.dataclass
+class SelectionResult:
+    """Candidate policies ranked by estimated value (best first).
+
+    Attributes:
+        ranking: ``[(name, ValueEstimate), ...]`` sorted by ``value``, descending (ties keep the
+            input order).
+        true_values: ``{name: true value}`` if given to :func:`select`.
+        metrics: :func:`torchrl_pcm.evaluation.metrics.summarize` of true values vs estimates
+            (``regret@k``, ``rank_correlation`` (Spearman), ``absolute_error``, ...), if true
+            values were given.
+
+    Examples:
+        >>> est = {n: ValueEstimate.from_returns(n, [v], [v], [1], 0.99) for n, v in [("a", 1.0), ("b", 2.0)]}
+        >>> res = select(est)
+        >>> res.best, res.names
+        ('b', ['b', 'a'])
+    """
+
+    ranking: list[tuple[str, ValueEstimate]]
+    true_values: dict[str, float] | None = None
+    metrics: dict[str, float] | None = None
+
+    @property
+    def best(self) -> str:
+        """Name of the top-ranked policy."""
+        return self.ranking[0][0]
+
+    @property
+    def names(self) -> list[str]:
+        """Policy names, best first."""
+        return [n for n, _ in self.ranking]
+
+    @property
+    def estimates(self) -> dict[str, ValueEstimate]:
+        """``{name: ValueEstimate}``, best first."""
+        return dict(self.ranking)
+
+    def to_dict(self) -> dict:
+        """A JSON-ready dict: ``best``, ``ranking`` (rank, name, estimate fields), ``true_values``,
+        ``metrics`` (``nan`` becomes ``None``)."""
+        ranking = []
+        for rank, (name, est) in enumerate(self.ranking, 1):
+            entry = {"rank": rank, **est.to_dict(), "name": name}
+            if self.true_values is not None:
+                entry["true_value"] = float(self.true_values[name])
+            ranking.append(entry)
+        metrics = None
+        if self.metrics is not None:
+            metrics = {k: (None if isinstance(v, float) and math.isnan(v) else v)
+                       for k, v in self.metrics.items()}
+        return {
+            "best": self.best,
+            "ranking": ranking,
+            "true_values": None if self.true_values is None else dict(self.true_values),
+            "metrics": metrics,
+        }
+
+    def table(self, digits: int = 2) -> str:
+        """The ranking as a markdown table (plus a metrics line when true values are known)."""
+        head = ["rank", "policy", "value", "stderr", "95% CI", "mean length", "non-finite"]
+        if self.true_values is not None:
+            head.append("true value")
+        lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        f = f"{{:.{digits}f}}"
+        for rank, (name, e) in enumerate(self.ranking, 1):
+            row = [str(rank), name, f.format(e.value), f.format(e.stderr),
+                   f"[{f.format(e.ci_low)}, {f.format(e.ci_high)}]", f"{e.mean_length:.1f}",
+                   str(e.num_nonfinite)]
+            if self.true_values is not None:
+                row.append(f.format(self.true_values[name]))
+            lines.append("| " + " | ".join(row) + " |")
+        if self.metrics:
+            shown = [k for k in self.metrics if not k.endswith("_std") and k != "num_policies"]
+            parts = [f"{k} {self.metrics[k]:.3f}" for k in shown]
+            lines.append("")
+            lines.append("Metrics (normalised by the true range): " + ", ".join(parts))
+        return "\n".join(lines)
+
+
+def _true_values(true_values: Mapping, names: Sequence[str]) -> dict[str, float]:
+    if not isinstance(true_values, Mapping):
+        raise TypeError(f"true_values must be a mapping name -> value, got {type(true_values).__name__}")
+    missing = [n for n in names if n not in true_values]
+    if missing:
+        raise KeyError(f"true_values lacks policies {missing}; it has {sorted(map(str, true_values))}")
+    out = {}
+    for n in names:
+        v = true_values[n]
+        out[n] = float(v.value if isinstance(v, ValueEstimate) else v)
+    return out
+
+
+def select(
+    model_or_env,
+    policies: Mapping | None = None,
+    true_values: Mapping | None = None,
+    k: int | Sequence[int] = 1,
+    n_resamples: int = 1000,
+    **evaluate_kwargs,
+) -> SelectionResult:
+    """Rank candidate policies by model value and pick the best.
+
+    Args:
+        model_or_env: a world model or :class:`~torchrl_pcm.envs.PCMEnv` (the policies are
+            evaluated with :func:`~torchrl_pcm.evaluation.evaluate`), or an already computed
+            mapping ``{name: ValueEstimate}`` (then ``policies`` is not needed).
+        policies: name -> policy module.
+        true_values: optional ``{name: float or ValueEstimate}`` (e.g. from
+            :func:`torchrl_pcm.data.true_value`) to report regret@k, Spearman rank correlation and
+            normalised absolute error (needs >= 2 policies with distinct true values).
+        k: ``k`` (or several) for regret@k.
+        n_resamples: bootstrap resamples (over policies) for the metrics' std.
+        **evaluate_kwargs: passed to :func:`~torchrl_pcm.evaluation.evaluate` (``num_rollouts``,
+            ``horizon``, ``gamma``, ``seed``, ``initial_observations``, ``env_id``, ...).
+
+    Returns:
+        A :class:`SelectionResult`.
+
+    Examples:
+        >>> # res = select(model, candidates, initial_observations=dataset, env_id="Hopper-v5",
+        >>> #              true_values=truth)
+        >>> # res.best, res.metrics["regret@1"]; print(res.table())
+    """
+    if isinstance(model_or_env, Mapping):
+        estimates = dict(model_or_env)
+        bad = [n for n, e in estimates.items() if not isinstance(e, ValueEstimate)]
+        if bad:
+            raise TypeError(f"estimates for {bad} are not ValueEstimate instances")
+    else:
+        from torchrl_pcm.evaluation.ope import evaluate
+
+        if policies is None:
+            raise TypeError("select(model_or_env, policies, ...) needs policies (name -> module)")
+        estimates = evaluate(model_or_env, policies, **evaluate_kwargs)
+    if not estimates:
+        raise ValueError("no policies to select from")
+    order = sorted(range(len(estimates)), key=lambda i: -list(estimates.values())[i].value)
+    items = list(estimates.items())
+    ranking = [(str(items[i][0]), items[i][1]) for i in order]
+    truth = metrics = None
+    if true_values is not None:
+        names = [n for n, _ in items]
+        truth = _true_values(true_values, names)
+        metrics = summarize([truth[n] for n in names], [estimates[n].value for n in names],
+                            k=k, n_resamples=n_resamples)
+    return SelectionResult(ranking=ranking, true_values=truth, metrics=metrics)
