@@ -152,7 +152,7 @@ class Trainer:
                     self._log({f"train/{k}": v.item() for k, v in losses.items()
                                if isinstance(v, torch.Tensor) and v.ndim == 0})
                     bar.set_postfix(loss=f"{total_loss(losses).item():.3f}",
-                                    holdout=f"{self.best_score:.4f}")
+                                    best_holdout="-" if math.isinf(self.best_score) else f"{self.best_score:.4f}")
                 if self.updates % c.eval_every == 0 and self._evaluate():
                     stopped_early = True
                     break
