@@ -87,3 +87,50 @@ def test_errors_name_the_problem(dataset_dir, tmp_path, capsys):
     assert main(["collect", "--env", "Hopper-v5", "--policy", "zero", "--episodes", "1", "--max-steps", "5",
                  "--out", str(dataset_dir), "--quiet"]) == 2
     assert str(dataset_dir) in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def model_file(dataset_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli-model") / "pcm.pt"
+    assert main(["train", "--data", str(dataset_dir), "--out", str(out), *TINY_TRAIN]) == 0
+    return out
+
+
+def test_evaluate_writes_the_documented_json_fields(model_file, tmp_path):
+    out = tmp_path / "ope.json"
+    assert main(["evaluate", "--model", str(model_file), "--policy", "builtin:hopper_ars_040",
+                 "--policy", "zero", "--rollouts", "3", "--horizon", "20", "--json", str(out), "--quiet"]) == 0
+    payload = json.loads(out.read_text())
+    assert set(payload) == {"hopper_ars_040", "zero"}
+    for entry in payload.values():
+        assert {"name", "value", "stderr", "ci_low", "ci_high"} <= set(entry)
+        assert entry["ci_low"] <= entry["value"] <= entry["ci_high"]
+        assert len(entry["returns"]) == 3 and max(entry["lengths"]) <= 20
+
+
+def test_select_ranks_and_reports_metrics_with_true_values(model_file, tmp_path, capsys):
+    truth = tmp_path / "truth.json"
+    truth.write_text(json.dumps({"a": {"value": 1.0}, "b": {"value": 5.0}, "c": 3.0}))
+    out = tmp_path / "sel.json"
+    assert main(["select", "--model", str(model_file), "--policy", "builtin:hopper_ars_040@a",
+                 "--policy", "zero@b", "--policy", "random@c", "--rollouts", "2", "--horizon", "10",
+                 "--true-values", str(truth), "--json", str(out), "--quiet"]) == 0
+    payload = json.loads(out.read_text())
+    values = [entry["value"] for entry in payload["ranking"]]
+    assert values == sorted(values, reverse=True)
+    assert payload["best"] == payload["ranking"][0]["name"]
+    assert "regret@1" in payload["metrics"]
+    assert f"selected: {payload['best']}" in capsys.readouterr().out
+    truth.write_text(json.dumps({"a": 1.0}))
+    assert main(["select", "--model", str(model_file), "--policy", "zero@b", "--rollouts", "2",
+                 "--horizon", "5", "--true-values", str(truth), "--quiet"]) == 2
+    assert "no true value for ['b']" in capsys.readouterr().err
+
+
+def test_mpc_runs_a_few_real_steps_with_tiny_settings(model_file, tmp_path):
+    out = tmp_path / "mpc.json"
+    assert main(["mpc", "--model", f"PCM={model_file}", "--env", "Hopper-v5", "--episodes", "1",
+                 "--steps", "3", "--horizon", "3", "--candidates", "8", "--elites", "2",
+                 "--iterations", "2", "--no-regret", "--no-true", "--json", str(out), "--quiet"]) == 0
+    payload = json.loads(out.read_text())
+    assert "PCM" in json.dumps(payload)

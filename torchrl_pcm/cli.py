@@ -95,6 +95,82 @@ def cmd_train(args) -> None:
           f"{trainer.best_score:.5f}; saved to {args.out} (checkpoints and logs in {run_dir})")
 
 
+def _model_and_policies(args):
+    from torchrl_pcm.world_model import PolicyConditionedWorldModel
+
+    model = PolicyConditionedWorldModel.load(args.model)
+    env_id = args.env or model.env_id
+    if env_id is None:
+        raise ValueError(f"{args.model} does not record its task; pass --env ENV")
+    return model, env_id, _policies(args.policy, env_id)
+
+
+def _ope_kwargs(args, model, env_id) -> dict:
+    kwargs = dict(num_rollouts=args.rollouts, horizon=args.horizon, gamma=args.gamma, seed=args.seed,
+                  progress=not args.quiet, env_id=env_id, sample=args.sample)
+    if args.data:
+        from torchrl_pcm.data import TrajectoryDataset
+
+        kwargs["initial_observations"] = TrajectoryDataset.load(args.data)
+    elif args.real_starts:
+        from torchrl_pcm.data import make_env
+        from torchrl_pcm.envs import observations_from_env
+
+        kwargs["initial_observations"] = observations_from_env(make_env(env_id), args.rollouts, seed=args.seed)
+    elif model.initial_observations is None:
+        raise ValueError(f"{args.model} holds no initial states; pass --data DIR or --real-starts")
+    return kwargs
+
+
+def cmd_evaluate(args) -> None:
+    from torchrl_pcm.evaluation import evaluate
+
+    model, env_id, policies = _model_and_policies(args)
+    results = evaluate(model, policies, **_ope_kwargs(args, model, env_id))
+    _print_values(results)
+    _write_json(args.json, {name: r.to_dict() for name, r in results.items()})
+
+
+def cmd_select(args) -> None:
+    from torchrl_pcm.evaluation import select
+
+    model, env_id, policies = _model_and_policies(args)
+    true_values = None
+    if args.true_values:
+        path = Path(args.true_values)
+        if not path.is_file():
+            raise FileNotFoundError(f"true-values file not found: {path}")
+        payload = json.loads(path.read_text())
+        true_values = {name: entry["value"] if isinstance(entry, dict) else float(entry)
+                       for name, entry in payload.items()}
+        missing = sorted(set(policies) - set(true_values))
+        if missing:
+            raise ValueError(f"{path} has no true value for {missing}")
+    result = select(model, policies, true_values=true_values, **_ope_kwargs(args, model, env_id))
+    print(result.table())
+    print(f"selected: {result.best}")
+    _write_json(args.json, result.to_dict())
+
+
+def cmd_mpc(args) -> None:
+    from torchrl_pcm.planning import run_mpc_comparison
+
+    models = {}
+    for spec in args.model or []:
+        name, sep, path = spec.partition("=")
+        if not sep:
+            name, path = Path(spec).stem, spec
+        models[name] = path
+    result = run_mpc_comparison(
+        args.env, models, episodes=args.episodes, steps=args.steps, horizon=args.horizon,
+        candidates=args.candidates, elites=args.elites, iterations=args.iterations,
+        particles=args.particles, include_true=not args.no_true, regret=not args.no_regret,
+        regret_every=args.regret_every, seed=args.seed, log=None if args.quiet else print,
+    )
+    print(result.table())
+    _write_json(args.json, result.to_dict())
+
+
 def cmd_quickstart(args) -> None:
     from torchrl_pcm.pipeline import QuickstartConfig, run_quickstart
 
@@ -182,6 +258,46 @@ def build_parser() -> argparse.ArgumentParser:
                    help="metrics logger; wandb runs offline unless WANDB_MODE says otherwise")
     p.add_argument("--run-dir", default=None, help="checkpoints and logs (default: OUT without suffix)")
     p.add_argument("--resume", default=None, metavar="CKPT", help="continue from a trainer checkpoint (last.pt)")
+    def add_ope(p):
+        p.add_argument("--model", required=True, help="a model file from `train`")
+        p.add_argument("--policy", action="append", required=True, metavar="SPEC",
+                       help="a target policy (repeatable; syntax below)")
+        p.add_argument("--env", default=None, help="gymnasium id (default: the one the model was trained on)")
+        p.add_argument("--rollouts", type=int, default=10, help="imagined rollouts per policy")
+        p.add_argument("--horizon", type=int, default=1000, help="rollout length")
+        p.add_argument("--gamma", type=float, default=0.995, help="discount")
+        p.add_argument("--seed", type=int, default=0, help="seed of start states and stochastic policies")
+        p.add_argument("--sample", action="store_true", help="sample model predictions instead of the mean")
+        p.add_argument("--data", default=None,
+                       help="dataset whose episode starts seed the rollouts (default: the model's own)")
+        p.add_argument("--real-starts", action="store_true",
+                       help="start from the real env's reset states instead (needs the simulator)")
+        p.add_argument("--json", default=None, help="write the results to this JSON file")
+
+    p = add("evaluate", cmd_evaluate, "Off-policy evaluation: each policy's value inside the model.")
+    add_ope(p)
+    p = add("select", cmd_select, "Offline policy selection: rank policies by model value, pick the best.")
+    add_ope(p)
+    p.add_argument("--true-values", default=None,
+                   help="JSON from `true-value` to report regret@1, rank correlation and error")
+
+    p = add("mpc", cmd_mpc, "Model predictive control (CEM) on a real env with learned models and the "
+                            "true simulator; returns and regrets.")
+    p.add_argument("--model", action="append", default=None, metavar="[NAME=]FILE",
+                   help="a model file to plan with (repeatable, e.g. PCM=pcm.pt --model PAM=pam.pt)")
+    p.add_argument("--env", required=True, help="gymnasium id, e.g. HalfCheetah-v5")
+    p.add_argument("--episodes", type=int, default=1, help="episodes per model")
+    p.add_argument("--steps", type=int, default=100, help="real steps per episode")
+    p.add_argument("--horizon", type=int, default=30, help="planning horizon (paper: 30)")
+    p.add_argument("--candidates", type=int, default=500, help="CEM candidates (paper: 500)")
+    p.add_argument("--elites", type=int, default=50, help="CEM elites (paper: 50)")
+    p.add_argument("--iterations", type=int, default=25, help="CEM iterations (paper: 25)")
+    p.add_argument("--particles", type=int, default=1, help="sampled predictions per candidate")
+    p.add_argument("--no-true", action="store_true", help="skip planning with the true simulator")
+    p.add_argument("--no-regret", action="store_true", help="skip the regret measurement")
+    p.add_argument("--regret-every", type=int, default=1, help="measure the regret every N real steps")
+    p.add_argument("--seed", type=int, default=0, help="seed")
+    p.add_argument("--json", default=None, help="write the results to this JSON file")
     return parser
 
 

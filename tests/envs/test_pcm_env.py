@@ -400,3 +400,17 @@ def test_sampled_predictions_are_seeded_and_differ_from_mean():
     m, a, b = (e.lean_rollout(pol, 5, start.clone()) for e in (mean_env, s1, s2))
     assert torch.equal(a["next", "observation"], b["next", "observation"])
     assert not torch.allclose(a["next", "observation"], m["next", "observation"])
+
+
+def test_a_trained_model_brings_its_own_starts_and_task():
+    from torchrl_pcm.world_model import PolicyConditionedWorldModel, WorldModelConfig
+
+    model = PolicyConditionedWorldModel(WorldModelConfig(obs_dim=11, act_dim=3, hidden_size=16,
+                                                         encoder_hidden_size=8, embedding_size=4,
+                                                         decoder_hidden_size=16))
+    model.env_id = "Hopper-v5"
+    model.initial_observations = torch.arange(22, dtype=torch.float32).reshape(2, 11)
+    env = PCMEnv(model)
+    assert env.env_id == "Hopper-v5" and env.termination == "rule"
+    starts = env.reset(batch_size=6)["observation"]
+    assert all(any(torch.equal(row, s) for s in model.initial_observations) for row in starts)

@@ -105,9 +105,11 @@ class PCMEnv(ModelBasedEnvBase):
         model: a PCM or PAM world model (put in eval mode: dropout off).
         initial_observations: episode starts to sample from, a tensor ``[E, obs_dim]`` or a
             :class:`~torchrl_pcm.data.TrajectoryDataset` (its episodes' first observations; its
-            ``info.env_id`` is used when ``env_id`` is not given). ``None``: every reset must
-            provide ``"observation"`` with ``set_state=True``.
-        env_id: gymnasium id for ``termination="rule"`` (e.g. ``"Hopper-v5"``).
+            ``info.env_id`` is used when ``env_id`` is not given). ``None``: the model's own
+            ``initial_observations`` (set by :func:`~torchrl_pcm.train` from its training data);
+            if it has none, every reset must provide ``"observation"`` with ``set_state=True``.
+        env_id: gymnasium id for ``termination="rule"`` (e.g. ``"Hopper-v5"``); default: the
+            dataset's, else the model's ``env_id``.
         termination: ``"rule"`` (``termination_fn(env_id)``), ``"model"`` (the model's learned
             head, probability > 0.5, or a Bernoulli draw when ``sample=True``), ``"none"``, a
             callable ``next_obs [..., obs_dim] -> bool [..., 1] or [...]``, or ``"auto"``
@@ -161,9 +163,11 @@ class PCMEnv(ModelBasedEnvBase):
         )
         self.world_model.eval()
         m = self.world_model
+        if initial_observations is None:  # a trained model remembers its data's episode starts
+            initial_observations = m.initial_observations
         obs, ds_env_id = _as_initial_observations(initial_observations, m.obs_dim)
         self.initial_observations = None if obs is None else obs.to(self.device)
-        self.env_id = env_id if env_id is not None else ds_env_id
+        self.env_id = next((e for e in (env_id, ds_env_id, m.env_id) if e is not None), None)
         if max_steps is not None and (isinstance(max_steps, bool) or int(max_steps) < 1):
             raise ValueError(f"max_steps must be a positive int or None, got {max_steps!r}")
         self.max_steps = None if max_steps is None else int(max_steps)
