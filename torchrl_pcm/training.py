@@ -75,6 +75,9 @@ class TrainerConfig:
         return cls(**{"lr": 3e-4, "max_updates": 100_000, "eval_every": 1000, "patience": 20, **overrides})
 
     def __post_init__(self):
+        if self.logger not in (None, "csv", "wandb", "tensorboard", "mlflow"):
+            raise ValueError(f"TrainerConfig.logger must be csv, wandb, tensorboard, mlflow or None, "
+                             f"got {self.logger!r}")
         for name in ("batch_episodes", "chunk_len", "max_updates", "eval_every", "patience"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainerConfig.{name} must be >= 1, got {getattr(self, name)}")
@@ -131,7 +134,10 @@ class Trainer:
         self._t0 = 0
         self._state: EncoderState | None = None
         self.logger = None
+        # time accounting, for the training benchmark: optimizer work vs holdout evaluation
         self.time_in_model = 0.0
+        self.time_in_eval = 0.0
+        self.transitions_seen = 0
 
     # ------------------------------------------------------------------ loop
     def fit(self) -> PolicyConditionedWorldModel:
@@ -195,6 +201,7 @@ class Trainer:
             torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.config.grad_clip)
         self.optimizer.step()
         self.time_in_model += time.perf_counter() - t
+        self.transitions_seen += int(chunk.get(MASK_KEY).sum())
         if self.model.policy_conditioned:
             self._state = EncoderState(losses.get(HIDDEN_KEY), losses.get(EMBEDDING_KEY))
         self._t0 += self.config.chunk_len
@@ -219,7 +226,9 @@ class Trainer:
 
     def _evaluate(self) -> bool:
         """Score the holdout; keep the best weights; return True when patience is exhausted."""
+        t = time.perf_counter()
         score = self.holdout_error()
+        self.time_in_eval += time.perf_counter() - t
         self.history.append({"updates": self.updates, "holdout_mse": score})
         self._log({"holdout/dynamics_mse": score})
         if score < self.best_score:
@@ -241,7 +250,12 @@ class Trainer:
             os.environ.setdefault("WANDB_MODE", "offline")
             kwargs["wandb_kwargs"] = {"offline": os.environ["WANDB_MODE"] == "offline",
                                       "project": "torchrl-pcm"}
-        self.logger = get_logger(self.config.logger, str(self.out_dir / "logs"), "train", **kwargs)
+        try:
+            self.logger = get_logger(self.config.logger, str(self.out_dir / "logs"), "train", **kwargs)
+        except ImportError as err:
+            extra = {"wandb": "pip install torchrl-pcm[wandb]", "tensorboard": "pip install tensorboard"}
+            hint = extra.get(self.config.logger, "install it")
+            raise ImportError(f"logger {self.config.logger!r} is not available ({err}); {hint}") from err
 
     def _log(self, scalars: dict):
         if self.logger is None:
