@@ -1,0 +1,31 @@
+"""Model predictive control with CEM inside a learned (PCM/PAM) or true (MuJoCo) model."""
+
+from torchrl_pcm.planning.cem import (
+    PLAN_INIT_KEY,
+    PLAN_KEY,
+    CEMController,
+    cem_update,
+    truncated_normal,
+)
+from torchrl_pcm.planning.comparison import MPCComparison, MPCRun, run_mpc_comparison
+from torchrl_pcm.planning.models import (
+    MujocoDynamics,
+    PlanningDynamics,
+    WorldModelDynamics,
+    as_dynamics,
+)
+
+__all__ = [
+    "PLAN_INIT_KEY",
+    "PLAN_KEY",
+    "CEMController",
+    "MPCComparison",
+    "MPCRun",
+    "MujocoDynamics",
+    "PlanningDynamics",
+    "WorldModelDynamics",
+    "as_dynamics",
+    "cem_update",
+    "run_mpc_comparison",
+    "truncated_normal",
+]

@@ -1,0 +1,308 @@
+"""Planning models: one interface for a learned PCM/PAM and for the true MuJoCo simulator.
+
+A planning dynamics has four methods (batch ``B`` = real envs, ``K`` = candidates, ``H`` =
+horizon); all tensors are torch tensors:
+
+- ``reset_history(batch_size) -> history``: real-trajectory state at an episode start (PCM: the
+  encoder's initial state; ``None`` for stateless models);
+- ``observe(history, obs [B, obs_dim], action [B, act_dim], next_obs [B, obs_dim]) -> history``:
+  advance it with one real transition (called exactly once per real step);
+- ``initial(obs [B, obs_dim], history) -> plan_state``: what every candidate starts from;
+- ``rollout(plan_state, actions [B, K, H, act_dim], generator=None) -> returns [B, K]``: the
+  predicted undiscounted reward sum of each candidate, rewards after a predicted termination
+  masked (the terminating step's reward counts).
+
+Plus attributes ``obs_dim``, ``act_dim``, ``action_low``, ``action_high`` (tensors ``[act_dim]``)
+and ``stochastic``. Subclass :class:`PlanningDynamics` or write any object with these members.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from torchrl_pcm.world_model import EncoderState, PolicyConditionedWorldModel
+
+__all__ = ["MujocoDynamics", "PlanningDynamics", "WorldModelDynamics", "as_dynamics"]
+
+
+class PlanningDynamics:
+    """Base class of the planning-model interface (module docstring); stateless defaults.
+
+    Examples:
+        >>> class Quadratic(PlanningDynamics):  # reward -(a - 0.5)^2, no state
+        ...     obs_dim, act_dim = 1, 1
+        ...     action_low, action_high = torch.tensor([-1.0]), torch.tensor([1.0])
+        ...     def initial(self, obs, history):
+        ...         return obs
+        ...     def rollout(self, plan_state, actions, generator=None):
+        ...         return -((actions - 0.5) ** 2).sum((-1, -2))
+        >>> Quadratic().rollout(None, torch.full((1, 2, 3, 1), 0.5)).tolist()
+        [[-0.0, -0.0]]
+    """
+
+    obs_dim: int
+    act_dim: int
+    action_low: torch.Tensor
+    action_high: torch.Tensor
+    stochastic: bool = False
+
+    def reset_history(self, batch_size: int):
+        return None
+
+    def observe(self, history, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor):
+        return history
+
+    def initial(self, obs: torch.Tensor, history):
+        raise NotImplementedError
+
+    def rollout(self, plan_state, actions: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        raise NotImplementedError
+
+
+class WorldModelDynamics(PlanningDynamics):
+    """A :class:`~torchrl_pcm.PolicyConditionedWorldModel` (PCM or PAM) as a planning model.
+
+    ``rollout`` runs ``H`` calls of ``model.step`` on the whole ``[B, K]`` batch of candidates
+    (eval mode, no autograd). For a PCM every candidate starts from the real encoder state (tiled,
+    not copied) and its encoder consumes its own imagined ``(s, a)``; ``observe`` advances the real
+    encoder state with ``model.advance``. PAM has no state.
+
+    Args:
+        model: the world model.
+        env_id: if given and :func:`~torchrl_pcm.envs.termination.termination_fn` knows it, its
+            rule decides predicted termination.
+        termination: ``None`` (the env's rule if ``env_id`` is given, else the model's learned
+            head if it has one, else never), ``"rule"``, ``"learned"``, ``"never"``, or a callable
+            ``next_obs [..., obs_dim] -> bool [..., 1]``.
+        sample: sample predictions from the model's Gaussian (``generator`` from the controller)
+            instead of using the mean; use with ``CEMController(num_particles > 1)``.
+
+    Examples:
+        >>> from torchrl_pcm.world_model import PolicyConditionedWorldModel, WorldModelConfig
+        >>> model = PolicyConditionedWorldModel(WorldModelConfig(obs_dim=3, act_dim=2, hidden_size=16,
+        ...     encoder_hidden_size=8, embedding_size=4, decoder_hidden_size=16))
+        >>> dyn = WorldModelDynamics(model)
+        >>> state = dyn.initial(torch.zeros(1, 3), dyn.reset_history(1))
+        >>> dyn.rollout(state, torch.zeros(1, 5, 4, 2)).shape
+        torch.Size([1, 5])
+    """
+
+    def __init__(
+        self,
+        model: PolicyConditionedWorldModel,
+        env_id: str | None = None,
+        termination: str | Callable | None = None,
+        sample: bool = False,
+    ):
+        self.model = model
+        self.obs_dim, self.act_dim = model.obs_dim, model.act_dim
+        self.action_low = model.action_low.detach().clone()
+        self.action_high = model.action_high.detach().clone()
+        self.stochastic = bool(sample)
+        self.sample = bool(sample)
+        self.termination = self._termination(termination, env_id)
+
+    def _termination(self, termination, env_id):
+        has_head = bool(self.model.config.learned_termination)
+        if callable(termination):
+            return termination
+        if termination is None:
+            termination = "rule" if env_id is not None else ("learned" if has_head else "never")
+        if termination == "rule":
+            if env_id is None:
+                raise ValueError("WorldModelDynamics: termination='rule' needs env_id")
+            from torchrl_pcm.envs.termination import termination_fn
+
+            return termination_fn(env_id)
+        if termination == "learned":
+            if not has_head:
+                raise ValueError(
+                    "WorldModelDynamics: termination='learned' but the model has no termination head "
+                    "(WorldModelConfig.learned_termination=False)"
+                )
+            return "learned"
+        if termination == "never":
+            return None
+        raise ValueError(
+            f"WorldModelDynamics: termination must be None, 'rule', 'learned', 'never' or a callable, got {termination!r}"
+        )
+
+    def reset_history(self, batch_size: int):
+        return self.model.initial_state((batch_size,))
+
+    def observe(self, history, obs, action, next_obs=None):
+        if history is None:
+            return None
+        with torch.no_grad():
+            return self.model.advance(history, obs, action)
+
+    def initial(self, obs, history):
+        return obs, history
+
+    def rollout(self, plan_state, actions, generator=None):
+        obs, history = plan_state
+        if actions.dim() != 4 or actions.shape[0] != obs.shape[0] or actions.shape[-1] != self.act_dim:
+            raise ValueError(
+                f"WorldModelDynamics.rollout: actions must be [B={obs.shape[0]}, K, H, act_dim={self.act_dim}], "
+                f"got {tuple(actions.shape)}"
+            )
+        B, K, H, _ = actions.shape
+        o = obs[:, None].expand(B, K, obs.shape[-1])
+        state = None
+        if history is not None:
+            state = EncoderState(
+                history.hidden[:, None].expand(B, K, *history.hidden.shape[1:]),
+                history.embedding[:, None].expand(B, K, history.embedding.shape[-1]),
+            )
+        returns = torch.zeros(B, K, device=obs.device)
+        alive = torch.ones(B, K, dtype=torch.bool, device=obs.device)
+        model = self.model
+        was_training = model.training
+        model.eval()
+        try:
+            with torch.no_grad():
+                for t in range(H):
+                    o, r, term, state = model.step(o, actions[:, :, t], state, self.sample, generator)
+                    returns = returns + torch.where(alive, r[..., 0], torch.zeros_like(returns))
+                    if self.termination is None:
+                        continue
+                    done = (term > 0.5) if self.termination == "learned" else self.termination(o)
+                    alive = alive & ~done[..., 0]
+        finally:
+            model.train(was_training)
+        return returns
+
+
+class MujocoDynamics(PlanningDynamics):
+    """The true simulator of a gymnasium MuJoCo task as a planning model (stateless, deterministic).
+
+    ``initial`` turns each observation back into a simulator state: ``qpos`` = zeros for the
+    positions the observation excludes (HalfCheetah, Hopper, Walker2d: the x position; Swimmer:
+    x and y) followed by the observed positions, ``qvel`` = the observed velocities. The tasks
+    are invariant to these translations (flat floor), so for HalfCheetah this state is exact up
+    to the solver's warm start; Hopper/Walker2d clip velocities to +-10 in the observation, so
+    it is inexact after a velocity exceeds that. Pass ``state_fn`` for other layouts.
+
+    ``rollout`` rolls the ``B * K`` candidates *sequentially* in one ``MjModel``/``MjData``
+    (``set_state`` then ``env.unwrapped.step`` per step), so rewards and termination are the
+    env's own. A candidate stops at its first termination. This is slow: about 40 us per step
+    for HalfCheetah-v5 on one CPU core, i.e. ~15 s per action at the paper's settings
+    (25 x 500 x 30 = 375k steps) against well under a second for a world model.
+
+    Args:
+        env_id: a gymnasium MuJoCo id, e.g. ``"HalfCheetah-v5"``.
+        state_fn: ``obs (np.ndarray [obs_dim]) -> (qpos, qvel)``; default described above.
+        **make_kwargs: passed to ``gymnasium.make``.
+
+    Examples:
+        >>> dyn = MujocoDynamics("HalfCheetah-v5")
+        >>> state = dyn.initial(torch.zeros(1, 17), None)
+        >>> dyn.rollout(state, torch.zeros(1, 2, 3, 6)).shape
+        torch.Size([1, 2])
+    """
+
+    def __init__(self, env_id: str, state_fn: Callable | None = None, **make_kwargs):
+        import gymnasium as gym
+
+        self.env_id = env_id
+        self.env = gym.make(env_id, **make_kwargs).unwrapped
+        if not hasattr(self.env, "set_state") or not hasattr(self.env, "data"):
+            raise ValueError(f"MujocoDynamics: {env_id!r} is not a gymnasium MuJoCo env (no set_state/data)")
+        self.env.reset(seed=0)
+        self.nq, self.nv = int(self.env.model.nq), int(self.env.model.nv)
+        self.obs_dim = int(self.env.observation_space.shape[0])
+        space = self.env.action_space
+        self.act_dim = int(space.shape[0])
+        self.action_low = torch.as_tensor(space.low, dtype=torch.float32)
+        self.action_high = torch.as_tensor(space.high, dtype=torch.float32)
+        self.stochastic = False
+        self.steps_simulated = 0
+        if state_fn is None:
+            excluded = self.nq + self.nv - self.obs_dim
+            if excluded not in (1, 2):
+                raise ValueError(
+                    f"MujocoDynamics: cannot rebuild the simulator state of {env_id!r} from its "
+                    f"{self.obs_dim}-dim observation (nq={self.nq}, nv={self.nv}); pass state_fn"
+                )
+            nq, nv = self.nq, self.nv
+
+            def state_fn(o):
+                qpos = np.concatenate([np.zeros(excluded), o[: nq - excluded]])
+                return qpos, o[nq - excluded: nq - excluded + nv]
+
+        self.state_fn = state_fn
+
+    def initial(self, obs, history=None):
+        arr = torch.as_tensor(obs).detach().cpu().double().numpy().reshape(-1, self.obs_dim)
+        return [tuple(np.asarray(x, dtype=np.float64) for x in self.state_fn(o)) for o in arr]
+
+    def rollout(self, plan_state, actions, generator=None):
+        acts = torch.as_tensor(actions).detach().cpu().double().numpy()
+        if acts.ndim != 4 or acts.shape[0] != len(plan_state) or acts.shape[-1] != self.act_dim:
+            raise ValueError(
+                f"MujocoDynamics.rollout: actions must be [B={len(plan_state)}, K, H, act_dim={self.act_dim}], "
+                f"got {tuple(acts.shape)}"
+            )
+        B, K, H, _ = acts.shape
+        env = self.env
+        out = np.zeros((B, K))
+        steps = 0
+        for b, (qpos, qvel) in enumerate(plan_state):
+            for k in range(K):
+                env.set_state(qpos, qvel)
+                total = 0.0
+                for t in range(H):
+                    _, r, terminated, _, _ = env.step(acts[b, k, t])
+                    total += r
+                    steps += 1
+                    if terminated:
+                        break
+                out[b, k] = total
+        self.steps_simulated += steps
+        return torch.as_tensor(out, dtype=torch.float32, device=torch.as_tensor(actions).device)
+
+    def true_returns(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """True H-step returns of plans ``[B, K, H, act_dim]`` from observations ``[B, obs_dim]``."""
+        return self.rollout(self.initial(obs), actions)
+
+
+def as_dynamics(model, env_id: str | None = None, sample: bool = False) -> PlanningDynamics:
+    """Turn ``"true"``, a world model, a checkpoint path or a planning dynamics into a planning dynamics.
+
+    Args:
+        model: ``"true"`` (:class:`MujocoDynamics` for ``env_id``), a
+            :class:`~torchrl_pcm.PolicyConditionedWorldModel`, a path to one saved with
+            ``model.save``, or an object that already implements the interface.
+        env_id: the task (termination rule for world models; required for ``"true"``).
+        sample: passed to :class:`WorldModelDynamics`.
+
+    Examples:
+        >>> as_dynamics("true", "HalfCheetah-v5").act_dim
+        6
+    """
+    if isinstance(model, str) and model == "true":
+        if env_id is None:
+            raise ValueError("as_dynamics('true') needs env_id")
+        return MujocoDynamics(env_id)
+    if isinstance(model, (str, os.PathLike)):
+        model = PolicyConditionedWorldModel.load(model)
+    if isinstance(model, PolicyConditionedWorldModel):
+        return WorldModelDynamics(model, env_id=env_id if _has_rule(env_id) else None, sample=sample)
+    if all(hasattr(model, m) for m in ("reset_history", "observe", "initial", "rollout")):
+        return model
+    raise TypeError(
+        f"cannot plan with a {type(model).__name__}: expected 'true', a PolicyConditionedWorldModel, "
+        "a checkpoint path or an object with reset_history/observe/initial/rollout"
+    )
+
+
+def _has_rule(env_id: str | None) -> bool:
+    if env_id is None:
+        return False
+    from torchrl_pcm.envs.termination import supported_env_ids
+
+    return env_id in supported_env_ids()
