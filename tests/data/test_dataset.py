@@ -278,3 +278,17 @@ def test_generic_without_episode_key_splits_at_done(td):
     # only `done`: counted as terminated (no way to tell a timeout)
     assert ds.data["next", "terminated"].sum().item() == 5
     assert isinstance(ds.data, TensorDict)
+
+
+def test_replay_buffer_filled_from_collect_keeps_its_metadata():
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+    from torchrl_pcm.data import collect
+    from torchrl_pcm.policies import ZeroPolicy
+
+    td = collect("Hopper-v5", {"zero": ZeroPolicy(3)}, 2, max_steps=15, progress=False)
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100))
+    rb.extend(td)
+    ds = TrajectoryDataset.from_replay_buffer(rb)
+    assert ds.info.env_id == "Hopper-v5" and ds.policy_names == ["zero"]
+    assert ds.info.source == "replay_buffer" and ds.num_episodes == 2

@@ -373,6 +373,11 @@ class TrajectoryDataset:
         if "episode" not in data.keys() and ("collector", "traj_ids") in data.keys(include_nested=True):
             data = data.clone(False)
             data.set("episode", data.get(("collector", "traj_ids")).long())
+        if info is None:  # a buffer filled from collect(...) still holds its metadata
+            try:
+                info = DatasetInfo.from_tensordict(data[0])
+            except Exception:  # non-tensor metadata that did not survive the storage
+                info = None
         info = dataclasses.replace(info or DatasetInfo(), source="replay_buffer")
         return cls(data, info=info, truncate_unfinished=truncate_unfinished)
 

@@ -85,7 +85,7 @@ def _validate(true_values: ArrayLike, estimates: ArrayLike) -> tuple[np.ndarray,
         raise ValueError(f"need at least 2 policies, got {v.shape[0]}")
     if np.ptp(v) == 0:
         raise DegenerateMetricError(
-            f"true_values are constant (all {v[0]!r}): the true range is zero, so normalised "
+            f"true_values are constant (all {float(v[0])!r}): the true range is zero, so normalised "
             "metrics and correlations are undefined"
         )
     return v, w
@@ -124,7 +124,7 @@ def _correlation(true_values, estimates, fn, label: str) -> float:
     v, w = _validate(true_values, estimates)
     if np.ptp(w) == 0:
         raise DegenerateMetricError(
-            f"estimates are constant (all {w[0]!r}): {label} correlation is undefined"
+            f"estimates are constant (all {float(w[0])!r}): {label} correlation is undefined"
         )
     return float(fn(v, w)[0])
 

@@ -75,9 +75,9 @@ class WorldModelDynamics(PlanningDynamics):
         model: the world model.
         env_id: if given and :func:`~torchrl_pcm.envs.termination.termination_fn` knows it, its
             rule decides predicted termination.
-        termination: ``None`` (the env's rule if ``env_id`` is given, else the model's learned
-            head if it has one, else never), ``"rule"``, ``"learned"``, ``"never"``, or a callable
-            ``next_obs [..., obs_dim] -> bool [..., 1]``.
+        termination: as in :class:`~torchrl_pcm.envs.PCMEnv`: ``"auto"`` (the env's rule if an
+            env id is known, else the model's learned head if it has one, else none), ``"rule"``,
+            ``"model"``, ``"none"``, or a callable ``next_obs [..., obs_dim] -> bool [..., 1]``.
         sample: sample predictions from the model's Gaussian (``generator`` from the controller)
             instead of using the mean; use with ``CEMController(num_particles > 1)``.
 
@@ -95,7 +95,7 @@ class WorldModelDynamics(PlanningDynamics):
         self,
         model: PolicyConditionedWorldModel,
         env_id: str | None = None,
-        termination: str | Callable | None = None,
+        termination: str | Callable = "auto",
         sample: bool = False,
     ):
         self.model = model
@@ -104,31 +104,31 @@ class WorldModelDynamics(PlanningDynamics):
         self.action_high = model.action_high.detach().clone()
         self.stochastic = bool(sample)
         self.sample = bool(sample)
-        self.termination = self._termination(termination, env_id)
+        self.termination = self._termination(termination, env_id if env_id is not None else model.env_id)
 
     def _termination(self, termination, env_id):
         has_head = bool(self.model.config.learned_termination)
         if callable(termination):
             return termination
-        if termination is None:
-            termination = "rule" if env_id is not None else ("learned" if has_head else "never")
+        if termination == "auto":
+            termination = "rule" if env_id is not None else ("model" if has_head else "none")
         if termination == "rule":
             if env_id is None:
                 raise ValueError("WorldModelDynamics: termination='rule' needs env_id")
             from torchrl_pcm.envs.termination import termination_fn
 
             return termination_fn(env_id)
-        if termination == "learned":
+        if termination == "model":
             if not has_head:
                 raise ValueError(
-                    "WorldModelDynamics: termination='learned' but the model has no termination head "
+                    "WorldModelDynamics: termination='model' but the model has no termination head "
                     "(WorldModelConfig.learned_termination=False)"
                 )
-            return "learned"
-        if termination == "never":
+            return "model"
+        if termination == "none":
             return None
         raise ValueError(
-            f"WorldModelDynamics: termination must be None, 'rule', 'learned', 'never' or a callable, got {termination!r}"
+            f"WorldModelDynamics: termination must be 'auto', 'rule', 'model', 'none' or a callable, got {termination!r}"
         )
 
     def reset_history(self, batch_size: int):
@@ -170,7 +170,7 @@ class WorldModelDynamics(PlanningDynamics):
                     returns = returns + torch.where(alive, r[..., 0], torch.zeros_like(returns))
                     if self.termination is None:
                         continue
-                    done = (term > 0.5) if self.termination == "learned" else self.termination(o)
+                    done = (term > 0.5) if self.termination == "model" else self.termination(o)
                     alive = alive & ~done[..., 0]
         finally:
             model.train(was_training)

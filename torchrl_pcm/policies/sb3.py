@@ -125,7 +125,8 @@ class SB3PolicyNet(nn.Module):
             x = ((x - self.obs_mean) / torch.sqrt(self.obs_var + self.epsilon)).clamp(
                 -self.clip_obs, self.clip_obs
             )
-        a = self.policy._predict(x, deterministic=True).to(torch.float32)
+        with torch.no_grad():  # a loaded policy is evaluated, never trained through
+            a = self.policy._predict(x, deterministic=True).to(torch.float32)
         if self.squash:
             a = self.low + 0.5 * (a + 1.0) * (self.high - self.low)
         else:

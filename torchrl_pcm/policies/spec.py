@@ -195,8 +195,9 @@ def make_policy(spec: str, env_id: str, action_low=-1.0, action_high=1.0) -> tup
         ``"observation"`` and writing ``"action"``.
 
     Raises:
-        ValueError / KeyError / FileNotFoundError naming the problem (unknown perturbation, bad
-        number, missing file, unknown built-in name, env mismatch).
+        ValueError: unknown perturbation, bad number, or a policy made for another env.
+        KeyError: unknown built-in name.
+        FileNotFoundError: missing policy file.
 
     Examples:
         >>> name, policy = make_policy("builtin:hopper_ars_300+gauss=0.1,seed=2", "Hopper-v5")
