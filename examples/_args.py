@@ -1,0 +1,34 @@
+"""The examples' command line: an ``Args`` dataclass at the top of each script becomes argparse.
+
+``--field-name VALUE`` per field; booleans are ``--x/--no-x``; tuple fields take a repeatable
+flag whose values replace the default.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+
+def arg(default, help: str):
+    """A dataclass field with a help string for the command line."""
+    return dataclasses.field(default=default, metadata={"help": help})
+
+
+def parse_args(cls, description: str, argv=None):
+    """An instance of the dataclass ``cls`` from the command line."""
+    parser = argparse.ArgumentParser(description=description,
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    for f in dataclasses.fields(cls):
+        flag, help_ = "--" + f.name.replace("_", "-"), f.metadata["help"]
+        if isinstance(f.default, bool):
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default, help=help_)
+        elif isinstance(f.default, tuple):
+            parser.add_argument(flag, action="append", help=f"{help_} (default: {list(f.default)})")
+        else:
+            parser.add_argument(flag, type=type(f.default), default=f.default, help=help_)
+    ns = vars(parser.parse_args(argv))
+    for f in dataclasses.fields(cls):  # an unused repeatable flag keeps its default
+        if isinstance(f.default, tuple):
+            ns[f.name] = tuple(ns[f.name]) if ns[f.name] else f.default
+    return cls(**ns)
