@@ -201,8 +201,10 @@ def build_parser() -> argparse.ArgumentParser:
                     "policies without touching the real system.",
         epilog=POLICY_SPEC_HELP,
     )
-    parser.add_argument("--threads", type=int, default=None,
-                        help="torch CPU threads (default: torch's own choice)")
+    # One thread by default: the networks are small, and on a busy machine torch's thread pool
+    # made training updates 10-20x slower (measured on the 2-core development machine).
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch CPU threads; 0 keeps torch's own choice")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     def add(name, func, help_text):
@@ -304,6 +306,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.threads < 0:
+        parser.error(f"--threads must be >= 0, got {args.threads}")
     if args.threads:
         import torch
 

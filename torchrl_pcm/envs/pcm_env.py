@@ -101,6 +101,10 @@ class PCMEnv(ModelBasedEnvBase):
     :meth:`lean_rollout` runs the same computation without ``EnvBase`` overhead, keeping finished
     rows absorbing (used by :func:`torchrl_pcm.evaluation.evaluate`).
 
+    With a ``torchrl.collectors.Collector``, pass ``auto_register_policy_transforms=False``: the
+    ``InitTracker`` it would add builds tensors from specs and breaks with ``batch_size=()``
+    (or build the env with a fixed ``batch_size=[N]``; see ``examples/imagined_data_pipeline.py``).
+
     Args:
         model: a PCM or PAM world model (put in eval mode: dropout off).
         initial_observations: episode starts to sample from, a tensor ``[E, obs_dim]`` or a

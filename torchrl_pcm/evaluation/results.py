@@ -20,7 +20,9 @@ class ValueEstimate:
         name: the policy's name.
         value: mean discounted return over the rollouts.
         stderr: standard error of ``value``.
-        ci_low, ci_high: bootstrap confidence interval of ``value``.
+        ci_low, ci_high: bootstrap confidence interval of ``value`` over the rollouts. For a model
+            estimate it covers rollout-to-rollout spread only (start states, sampling), not the
+            model's own error: a deterministic model can be confidently wrong.
         undiscounted: mean undiscounted return.
         returns: per-rollout discounted returns.
         undiscounted_returns: per-rollout undiscounted returns.
