@@ -1,0 +1,155 @@
+"""FQE adapter (d3rlpy): data conversion, raw observations for the policy, analytic values."""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+from torchrl_pcm.data import TrajectoryDataset
+
+d3rlpy = pytest.importorskip("d3rlpy", reason="d3rlpy not installed (extra 'fqe')")
+
+from torchrl_pcm.baselines.fqe import (  # noqa: E402
+    FQESettings,
+    PolicyAlgo,
+    TransitionSampler,
+    fit_fqe,
+    fqe_evaluate,
+    require_d3rlpy,
+    to_d3rlpy_dataset,
+)
+
+GAMMA = 0.9
+OFFSET = 100.0  # observations live in [100, 101]: scaled ones would be near 0
+
+
+def _dataset(episodes=20, length=50, reward="action_sq", seed=0, terminate_first=False):
+    """Random-walk-free toy MDP: s ~ U[OFFSET, OFFSET + 1]^2 i.i.d., actions U[-1, 1]."""
+    g = torch.Generator().manual_seed(seed)
+    rows = []
+    for e in range(episodes):
+        obs = OFFSET + torch.rand(length + 1, 2, generator=g)
+        act = torch.rand(length, 1, generator=g) * 2 - 1
+        rew = act ** 2 if reward == "action_sq" else torch.ones(length, 1)
+        term = torch.zeros(length, 1, dtype=torch.bool)
+        trunc = torch.zeros(length, 1, dtype=torch.bool)
+        if terminate_first and e == 0:
+            term[-1] = True
+        else:
+            trunc[-1] = True
+        rows.append(TensorDict({
+            "observation": obs[:-1], "action": act,
+            "next": {"observation": obs[1:], "reward": rew, "terminated": term, "truncated": trunc,
+                     "done": term | trunc},
+            "episode": torch.full((length,), e, dtype=torch.long),
+        }, [length]))
+    return TrajectoryDataset(torch.cat(rows, 0))
+
+
+class _Recorder(nn.Module):
+    """Random-sign policy (a = +-1): its mean action 0 would give reward 0. Records its inputs."""
+
+    def __init__(self):
+        super().__init__()
+        self.low, self.high = np.inf, -np.inf
+
+    def forward(self, obs):
+        self.low = min(self.low, float(obs.min()))
+        self.high = max(self.high, float(obs.max()))
+        return (torch.randint(0, 2, (*obs.shape[:-1], 1)) * 2 - 1).float()
+
+
+SMALL = dict(n_steps=800, batch_size=64, hidden_units=(64, 64), learning_rate=1e-3,
+             target_update_interval=8, action_samples=20)
+
+
+def test_require_d3rlpy_names_the_extra(monkeypatch):
+    monkeypatch.setitem(sys.modules, "d3rlpy", None)
+    with pytest.raises(ImportError, match=r"torchrl-pcm\[fqe\]"):
+        require_d3rlpy()
+
+
+def test_package_imports_without_d3rlpy(monkeypatch):
+    import torchrl_pcm.baselines as baselines
+    import torchrl_pcm.baselines.fqe as fqe
+
+    monkeypatch.setitem(sys.modules, "d3rlpy", None)  # "import d3rlpy" now raises ImportError
+    try:
+        importlib.reload(fqe)
+        importlib.reload(baselines)
+        assert callable(baselines.fqe_evaluate)
+    finally:
+        monkeypatch.undo()
+        importlib.reload(fqe)
+        importlib.reload(baselines)
+
+
+def test_conversion_matches_dataset_transitions():
+    ds = _dataset(episodes=3, length=5, terminate_first=True)
+    buf = to_d3rlpy_dataset(ds, reward_scale=2.0)
+    assert buf.transition_count == len(ds) == 15
+    from d3rlpy.dataset import BasicTransitionPicker
+
+    pick = BasicTransitionPicker()
+    data = ds.data
+    row = 0
+    for ep in buf.episodes:
+        for i in range(ep.transition_count):
+            tr = pick(ep, i)
+            np.testing.assert_allclose(tr.observation, data["observation"][row].numpy())
+            np.testing.assert_allclose(tr.action, data["action"][row].numpy())
+            np.testing.assert_allclose(tr.reward, data["next", "reward"][row].numpy() / 2.0, rtol=1e-6)
+            terminal = bool(data["next", "terminated"][row])
+            assert tr.terminal == float(terminal)
+            if not terminal:  # truncated last steps keep their real next observation
+                np.testing.assert_allclose(tr.next_observation, data["next", "observation"][row].numpy())
+            row += 1
+    assert row == len(ds)
+    # the vectorised sampler draws exactly these transitions
+    s = TransitionSampler(ds, reward_scale=2.0)
+    np.testing.assert_allclose(s.rewards[:, 0], data["next", "reward"][:, 0].numpy() / 2.0, rtol=1e-6)
+    assert s.terminals.sum() == 1 and s.terminals[4, 0] == 1 and (s.next_observations[4] == 0).all()
+    np.testing.assert_allclose(s.next_observations[5:], data["next", "observation"][5:].numpy())
+
+
+def test_policy_algo_unscales_what_d3rlpy_passes():
+    from d3rlpy.preprocessing import StandardObservationScaler
+
+    rec = _Recorder()
+    pi = TensorDictModule(rec, in_keys=["observation"], out_keys=["action"])
+    scaler = StandardObservationScaler(mean=np.array([OFFSET, OFFSET]), std=np.array([2.0, 2.0]))
+    algo = PolicyAlgo(pi, observation_scaler=scaler)
+    raw = torch.full((4, 2), OFFSET + 0.5)
+    algo.impl.predict_best_action(scaler.transform(raw))
+    assert rec.low == pytest.approx(OFFSET + 0.5, abs=1e-3) and rec.high == pytest.approx(OFFSET + 0.5, abs=1e-3)
+
+
+def test_constant_reward_value_is_r_over_one_minus_gamma():
+    ds = _dataset(reward="constant")
+    rec = _Recorder()
+    pi = TensorDictModule(rec, in_keys=["observation"], out_keys=["action"])
+    est = fqe_evaluate(ds, {"pi": pi}, gamma=GAMMA, settings=FQESettings(**SMALL), progress=False)
+    assert est["pi"].value == pytest.approx(1.0 / (1.0 - GAMMA), rel=0.1)
+    # the policy only ever saw raw observations (scaled ones would be near 0)
+    assert OFFSET - 1e-3 <= rec.low and rec.high <= OFFSET + 1 + 1e-3
+
+
+def test_stochastic_target_is_sampled_not_averaged():
+    # r = a^2, target a = +-1 at random: V = 1 / (1 - gamma) = 10; its mean action 0 would give 0.
+    ds = _dataset(reward="action_sq")
+    pi = TensorDictModule(_Recorder(), in_keys=["observation"], out_keys=["action"])
+    fitted = fit_fqe(ds, pi, gamma=GAMMA, settings=FQESettings(**SMALL))
+    starts = ds.initial_observations.numpy()
+    value = fitted.value(starts, num_action_samples=20).mean()
+    assert value == pytest.approx(1.0 / (1.0 - GAMMA), rel=0.12)
+    # Q(s, 0) = 0 + gamma * V: the immediate reward a^2 was learned from the data
+    q0 = fitted.q_value(starts, np.zeros((len(starts), 1), np.float32)).mean()
+    assert q0 == pytest.approx(GAMMA / (1.0 - GAMMA), rel=0.15)
+    assert value - q0 == pytest.approx(1.0, abs=0.4)

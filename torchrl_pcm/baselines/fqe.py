@@ -1,0 +1,454 @@
+"""Fitted Q Evaluation (FQE) of TorchRL policies through d3rlpy (optional extra ``fqe``).
+
+FQE (Le et al., 2019) fits ``Q(s, a) ~ r + gamma * Q'(s', a' ~ pi(s'))`` on the offline data for
+one target policy ``pi``, then estimates its value as the mean over the data's initial states of
+``Q(s0, a0)``, ``a0 ~ pi(s0)``. This module feeds our data and policies to
+:class:`d3rlpy.ope.FQE`:
+
+- :func:`to_d3rlpy_dataset` turns a :class:`~torchrl_pcm.data.TrajectoryDataset` into a d3rlpy
+  ``ReplayBuffer``: terminated episodes end in an absorbing state (no bootstrap); truncated
+  episodes (time limits) keep their real last next observation and bootstrap from it.
+- :class:`PolicyAlgo` is the "algo" d3rlpy's FQE asks for next actions. It calls our TorchRL
+  policy module on *raw* observations: when FQE's Q network uses an observation scaler, d3rlpy
+  hands the algo scaled observations, so :class:`PolicyAlgo` undoes the scaling before calling
+  the policy. Stochastic policies are sampled (the module is simply called; perturbation
+  wrappers and ``ProbabilisticActor``\\ s under ``ExplorationType.RANDOM`` draw a fresh action),
+  never replaced by their mean.
+- :func:`fqe_evaluate` runs one FQE per target policy with a fixed budget and returns
+  :class:`~torchrl_pcm.evaluation.ValueEstimate`\\ s like :func:`torchrl_pcm.evaluation.evaluate`.
+
+d3rlpy is imported inside the functions: ``import torchrl_pcm`` works without it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+import time
+from collections.abc import Mapping
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from torchrl_pcm.evaluation.results import ValueEstimate
+
+__all__ = [
+    "FQESettings",
+    "FittedFQE",
+    "PolicyAlgo",
+    "TransitionSampler",
+    "fit_fqe",
+    "fqe_evaluate",
+    "require_d3rlpy",
+    "to_d3rlpy_dataset",
+]
+
+_MISSING = (
+    "FQE needs d3rlpy, an optional dependency: install the extra with "
+    "`pip install \"torchrl-pcm[fqe]\"` (or `pip install d3rlpy`)"
+)
+
+
+def require_d3rlpy():
+    """Import and return d3rlpy, or raise an ImportError naming the ``fqe`` extra.
+
+    Examples:
+        >>> d3rlpy = require_d3rlpy()  # doctest: +SKIP
+    """
+    try:
+        import d3rlpy
+    except ImportError as err:  # pragma: no cover - depends on the environment
+        raise ImportError(_MISSING) from err
+    return d3rlpy
+
+
+@dataclasses.dataclass
+class FQESettings:
+    """Budget and architecture of one FQE fit (the same for every target policy).
+
+    Args:
+        n_steps: gradient steps per target policy.
+        max_time_s: optional wall-clock budget per target policy; training stops after it.
+        batch_size: transitions per step.
+        learning_rate: Adam learning rate.
+        hidden_units: Q-network MLP sizes (d3rlpy ``VectorEncoderFactory``).
+        target_update_interval: steps between hard target-network updates. With
+            ``gamma = 0.995`` a value needs hundreds of backups to propagate, so keep
+            ``n_steps / target_update_interval`` in the hundreds.
+        n_critics: ensemble size (the estimate is the ensemble mean).
+        scale_observations: standardise the Q network's inputs with the dataset mean/std
+            (the policy still receives raw observations, see :class:`PolicyAlgo`).
+        scale_rewards: divide rewards by ``mean|r| / (1 - gamma)`` so that Q is O(1); values
+            are multiplied back.
+        action_samples: actions drawn per initial state for the value (stochastic targets).
+        seed: seeds the Q-network initialisation and the batch sampling.
+        progress: show a tqdm bar per fit.
+    """
+
+    n_steps: int = 20_000
+    max_time_s: float | None = None
+    batch_size: int = 256
+    learning_rate: float = 3e-4
+    hidden_units: tuple[int, ...] = (256, 256)
+    target_update_interval: int = 20
+    n_critics: int = 1
+    scale_observations: bool = True
+    scale_rewards: bool = True
+    action_samples: int = 10
+    seed: int = 0
+    progress: bool = False
+
+    def __post_init__(self):
+        for name in ("n_steps", "batch_size", "target_update_interval", "n_critics", "action_samples"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"FQESettings.{name} must be >= 1, got {getattr(self, name)}")
+        if not self.learning_rate > 0:
+            raise ValueError(f"FQESettings.learning_rate must be > 0, got {self.learning_rate}")
+
+
+def _policy_actions(policy, observations: torch.Tensor) -> torch.Tensor:
+    """Call a TorchRL policy module on a batch of raw observations ``[B, obs_dim]``."""
+    td = TensorDict({"observation": observations.to(torch.float32)}, batch_size=observations.shape[:1])
+    with torch.no_grad():
+        out = policy(td)
+    action = out.get("action", None) if out is not None else None
+    if action is None:
+        action = td.get("action", None)
+    if action is None:
+        raise KeyError(f"policy {type(policy).__name__} did not write an 'action' entry")
+    return action.to(torch.float32)
+
+
+class _PolicyImpl:
+    """What d3rlpy's FQE implementation calls on ``algo.impl``: next actions for a batch."""
+
+    def __init__(self, policy, observation_scaler=None, exploration_type=None):
+        self.policy = policy
+        self.observation_scaler = observation_scaler
+        self.exploration_type = exploration_type
+        self.num_calls = 0
+
+    def _context(self):
+        if self.exploration_type is None:
+            return contextlib.nullcontext()
+        from torchrl.envs.utils import set_exploration_type
+
+        return set_exploration_type(self.exploration_type)
+
+    def predict_best_action(self, x: torch.Tensor) -> torch.Tensor:
+        """Actions of the target policy at observations ``x`` as FQE's Q network sees them."""
+        raw = x
+        if self.observation_scaler is not None:
+            raw = self.observation_scaler.reverse_transform(x)
+        self.num_calls += 1
+        with self._context():
+            return _policy_actions(self.policy, raw.detach().cpu()).to(x.device)
+
+    # d3rlpy calls this name for stochastic sampling; a TorchRL policy samples when called.
+    sample_action = predict_best_action
+
+
+class PolicyAlgo:
+    """A TorchRL policy module dressed as the d3rlpy "algo" that :class:`d3rlpy.ope.FQE` evaluates.
+
+    FQE only needs ``algo.impl.predict_best_action(obs)`` for next actions during training and
+    ``algo.predict(obs)`` for numpy use. Both call the TorchRL policy on raw observations.
+
+    Args:
+        policy: TensorDict module reading ``"observation"`` and writing ``"action"``.
+        observation_scaler: the d3rlpy scaler of the FQE's Q network, if any; the observations
+            d3rlpy passes to ``impl`` are then scaled and are un-scaled before the policy sees them.
+        exploration_type: optional ``torchrl.envs.utils.ExplorationType`` set around policy calls
+            (e.g. ``RANDOM`` to sample a ``ProbabilisticActor``).
+
+    Examples:
+        >>> from tensordict.nn import TensorDictModule
+        >>> pi = TensorDictModule(torch.nn.Linear(3, 1), in_keys=["observation"], out_keys=["action"])
+        >>> PolicyAlgo(pi).predict(np.zeros((2, 3), dtype=np.float32)).shape
+        (2, 1)
+    """
+
+    def __init__(self, policy, observation_scaler=None, exploration_type=None):
+        self.policy = policy
+        self.impl = _PolicyImpl(policy, observation_scaler, exploration_type)
+
+    def predict(self, x) -> np.ndarray:
+        """Actions for raw observations ``x`` (numpy ``[B, obs_dim]``), as numpy."""
+        with self.impl._context():
+            return _policy_actions(self.policy, torch.as_tensor(np.asarray(x))).numpy()
+
+    sample_action = predict
+
+
+def to_d3rlpy_dataset(dataset, reward_scale: float = 1.0):
+    """A d3rlpy ``ReplayBuffer`` with the same transitions as ``dataset``.
+
+    d3rlpy stores only observations per episode and takes the next observation from the next
+    row. So a *terminated* episode is stored as is (``terminated=True``: its last transition has
+    no bootstrap), and a *truncated* one (time limit) gets its real final next observation
+    appended as an extra row (with a dummy action and reward that no transition uses), so that
+    every real transition, the last one included, bootstraps from its real next observation.
+
+    Args:
+        dataset: a :class:`~torchrl_pcm.data.TrajectoryDataset`.
+        reward_scale: rewards are divided by this.
+
+    Returns:
+        ``d3rlpy.dataset.ReplayBuffer`` (an ``InfiniteBuffer``) with one episode per dataset
+        episode and exactly ``len(dataset)`` transitions.
+
+    Raises:
+        ValueError: the dataset has transitions whose next observation is unknown
+            (``("pcm", "valid_next")`` False, e.g. D4RL timeouts) inside an episode.
+
+    Examples:
+        >>> buf = to_d3rlpy_dataset(dataset)  # doctest: +SKIP
+        >>> buf.transition_count == len(dataset)  # doctest: +SKIP
+        True
+    """
+    require_d3rlpy()
+    from d3rlpy.constants import ActionSpace
+    from d3rlpy.dataset import Episode, InfiniteBuffer, ReplayBuffer
+
+    data = dataset.data
+    obs = data.get("observation").numpy()
+    nobs = data.get(("next", "observation")).numpy()
+    act = data.get("action").numpy()
+    rew = (data.get(("next", "reward")).reshape(-1, 1).double() / float(reward_scale)).float().numpy()
+    term = data.get(("next", "terminated")).reshape(-1).numpy()
+    valid = data.get(("pcm", "valid_next")).reshape(-1).numpy()
+    episodes = []
+    for start, length in dataset.episode_bounds.tolist():
+        end = start + length
+        last = end - 1
+        if not valid[start:end].all():
+            bad = start + int(np.flatnonzero(~valid[start:end])[0])
+            if bad != last or not term[last]:
+                raise ValueError(
+                    f"episode starting at row {start}: transition {bad} has an unknown next "
+                    "observation (('pcm', 'valid_next') False); FQE needs real next observations"
+                )
+        if term[last]:
+            episodes.append(Episode(observations=obs[start:end], actions=act[start:end],
+                                    rewards=rew[start:end], terminated=True))
+        else:
+            episodes.append(Episode(
+                observations=np.concatenate([obs[start:end], nobs[last:end]], 0),
+                actions=np.concatenate([act[start:end], np.zeros_like(act[last:end])], 0),
+                rewards=np.concatenate([rew[start:end], np.zeros_like(rew[last:end])], 0),
+                terminated=False,
+            ))
+    return ReplayBuffer(InfiniteBuffer(), episodes=episodes, action_space=ActionSpace.CONTINUOUS,
+                        action_size=int(act.shape[-1]))
+
+
+class TransitionSampler:
+    """Uniform mini-batches of transitions as d3rlpy ``TransitionMiniBatch``\\ es, vectorised.
+
+    d3rlpy's ``ReplayBuffer.sample_transition_batch`` picks transitions one by one in Python
+    (about 10 ms for 256); this draws the same kind of batch (uniform over all transitions, the
+    same fields as d3rlpy's ``BasicTransitionPicker``: zero next observation and ``terminal = 1``
+    after a termination, the real next observation otherwise) with one numpy index.
+
+    Args:
+        dataset: a :class:`~torchrl_pcm.data.TrajectoryDataset`.
+        reward_scale: rewards are divided by this.
+        seed: seed of the index generator.
+
+    Examples:
+        >>> sampler = TransitionSampler(dataset, seed=0)  # doctest: +SKIP
+        >>> sampler.sample(256).observations.shape  # doctest: +SKIP
+        (256, 11)
+    """
+
+    def __init__(self, dataset, reward_scale: float = 1.0, seed: int = 0):
+        data = dataset.data
+        self.terminals = data.get(("next", "terminated")).reshape(-1, 1).float().numpy()
+        self.observations = data.get("observation").numpy().astype(np.float32)
+        self.actions = data.get("action").numpy().astype(np.float32)
+        self.rewards = (data.get(("next", "reward")).reshape(-1, 1).double() / float(reward_scale)).float().numpy()
+        nobs = data.get(("next", "observation")).numpy().astype(np.float32)
+        self.next_observations = np.where(self.terminals > 0, 0.0, nobs).astype(np.float32)
+        # the dataset's next action (d3rlpy fills it; FQE does not use it): zeros at episode ends
+        nact = np.zeros_like(self.actions)
+        same = data.get("episode")[1:] == data.get("episode")[:-1]
+        nact[:-1][same.numpy()] = self.actions[1:][same.numpy()]
+        self.next_actions = nact
+        self.rng = np.random.default_rng(seed)
+
+    def __len__(self) -> int:
+        return self.observations.shape[0]
+
+    def sample(self, batch_size: int):
+        """A ``d3rlpy.dataset.TransitionMiniBatch`` of ``batch_size`` uniform transitions."""
+        from d3rlpy.dataset import TransitionMiniBatch
+
+        i = self.rng.integers(0, len(self), size=int(batch_size))
+        return TransitionMiniBatch(
+            observations=self.observations[i], actions=self.actions[i], rewards=self.rewards[i],
+            next_observations=self.next_observations[i], next_actions=self.next_actions[i],
+            terminals=self.terminals[i], intervals=np.ones((len(i), 1), dtype=np.float32),
+            transitions=[],
+        )
+
+
+def _reward_scale(dataset, gamma: float, enabled: bool) -> float:
+    if not enabled:
+        return 1.0
+    mean_abs = float(dataset.data.get(("next", "reward")).abs().double().mean())
+    return mean_abs / (1.0 - gamma) if mean_abs > 0 and gamma < 1 else 1.0
+
+
+@dataclasses.dataclass
+class FittedFQE:
+    """A fitted FQE for one policy. ``value(obs)`` gives ``E_{a ~ pi(obs)} Q(obs, a)``.
+
+    Attributes:
+        fqe: the ``d3rlpy.ope.FQE`` object.
+        algo: the :class:`PolicyAlgo` it evaluates.
+        reward_scale: Q-values are multiplied by this to undo reward scaling.
+        steps: gradient steps taken; ``losses``: mean TD loss per 1000 steps; ``time_s``.
+    """
+
+    fqe: object
+    algo: PolicyAlgo
+    reward_scale: float
+    steps: int
+    losses: list[float]
+    time_s: float
+
+    def q_value(self, observations, actions) -> np.ndarray:
+        """``Q(s, a)`` in reward units for raw observations/actions ``[B, ...]`` (numpy)."""
+        q = self.fqe.predict_value(np.asarray(observations, dtype=np.float32),
+                                   np.asarray(actions, dtype=np.float32))
+        return np.asarray(q, dtype=np.float64).reshape(-1) * self.reward_scale
+
+    def value(self, observations, num_action_samples: int = 10) -> np.ndarray:
+        """Per-observation ``mean_k Q(s, a_k)``, ``a_k ~ pi(s)`` drawn ``num_action_samples`` times."""
+        s = torch.as_tensor(np.asarray(observations, dtype=np.float32))
+        reps = s.repeat(int(num_action_samples), 1)
+        with self.algo.impl._context():
+            a = _policy_actions(self.algo.policy, reps)
+        q = self.q_value(reps.numpy(), a.numpy())
+        return q.reshape(int(num_action_samples), s.shape[0]).mean(0)
+
+
+def fit_fqe(dataset, policy, gamma: float = 0.995, settings: FQESettings | None = None,
+            buffer=None, exploration_type=None) -> FittedFQE:
+    """Fit d3rlpy's FQE for one target policy on ``dataset``.
+
+    Args:
+        dataset: a :class:`~torchrl_pcm.data.TrajectoryDataset`.
+        policy: the target policy (TensorDict module ``"observation"`` -> ``"action"``).
+        gamma: discount.
+        settings: :class:`FQESettings`.
+        buffer: a ready :func:`to_d3rlpy_dataset` buffer built with this dataset's reward scale
+            (saves rebuilding it for every policy); d3rlpy builds the networks from it. Batches
+            come from a :class:`TransitionSampler` over the same transitions.
+        exploration_type: see :class:`PolicyAlgo`.
+
+    Returns:
+        A :class:`FittedFQE`.
+
+    Examples:
+        >>> fitted = fit_fqe(dataset, policy, settings=FQESettings(n_steps=2000))  # doctest: +SKIP
+        >>> fitted.value(dataset.initial_observations.numpy()).mean()  # doctest: +SKIP
+    """
+    d3rlpy = require_d3rlpy()
+    from d3rlpy.models.encoders import VectorEncoderFactory
+    from d3rlpy.preprocessing import StandardObservationScaler
+    from tqdm.auto import tqdm
+
+    s = settings or FQESettings()
+    scale = _reward_scale(dataset, gamma, s.scale_rewards)
+    if buffer is None:
+        buffer = to_d3rlpy_dataset(dataset, reward_scale=scale)
+    scaler = None
+    if s.scale_observations:
+        obs = dataset.data.get("observation").double()
+        scaler = StandardObservationScaler(mean=obs.mean(0).numpy(), std=obs.std(0).numpy())
+    algo = PolicyAlgo(policy, observation_scaler=scaler, exploration_type=exploration_type)
+    config = d3rlpy.ope.FQEConfig(
+        learning_rate=s.learning_rate, batch_size=s.batch_size, gamma=gamma,
+        n_critics=s.n_critics, target_update_interval=s.target_update_interval,
+        observation_scaler=scaler,
+        encoder_factory=VectorEncoderFactory(hidden_units=list(s.hidden_units)),
+    )
+    sampler = TransitionSampler(dataset, reward_scale=scale, seed=s.seed)
+    np_state = np.random.get_state()
+    losses, chunk = [], []
+    start = time.perf_counter()
+    try:
+        with torch.random.fork_rng():
+            d3rlpy.seed(s.seed)
+            fqe = d3rlpy.ope.FQE(algo=algo, config=config, device=False)
+            fqe.build_with_dataset(buffer)
+            steps = 0
+            for _ in tqdm(range(s.n_steps), disable=not s.progress, desc="FQE", unit="upd"):
+                out = fqe.update(sampler.sample(s.batch_size))
+                steps += 1
+                chunk.append(out["loss"])
+                if len(chunk) == 1000:
+                    losses.append(float(np.mean(chunk)))
+                    chunk = []
+                if s.max_time_s is not None and time.perf_counter() - start > s.max_time_s:
+                    break
+    finally:
+        np.random.set_state(np_state)
+    if chunk:
+        losses.append(float(np.mean(chunk)))
+    return FittedFQE(fqe=fqe, algo=algo, reward_scale=scale, steps=steps, losses=losses,
+                     time_s=time.perf_counter() - start)
+
+
+def fqe_evaluate(
+    dataset,
+    policies: Mapping,
+    gamma: float = 0.995,
+    settings: FQESettings | None = None,
+    initial_observations=None,
+    progress: bool = True,
+    exploration_type=None,
+) -> dict[str, ValueEstimate]:
+    """FQE value of each policy: mean over initial states of ``E_{a ~ pi} Q(s0, a)``.
+
+    One FQE is fitted per policy with the same :class:`FQESettings` (same budget and seed).
+
+    Args:
+        dataset: a :class:`~torchrl_pcm.data.TrajectoryDataset` (the behaviour data).
+        policies: ``{name: policy module}``.
+        gamma: discount.
+        settings: :class:`FQESettings`.
+        initial_observations: starts ``[E, obs_dim]``; default: the dataset's episode starts.
+        progress: print one line per fitted policy.
+        exploration_type: see :class:`PolicyAlgo`.
+
+    Returns:
+        ``{name: ValueEstimate}``; ``returns`` holds the per-start values, ``undiscounted`` is
+        ``nan`` and ``lengths`` are 0 (FQE has no rollouts).
+
+    Examples:
+        >>> est = fqe_evaluate(dataset, {"ppo": ppo}, settings=FQESettings(n_steps=5000))  # doctest: +SKIP
+        >>> est["ppo"].value  # doctest: +SKIP
+    """
+    if not isinstance(policies, Mapping) or not policies:
+        raise TypeError(f"policies must be a non-empty mapping name -> policy module, got {type(policies).__name__}")
+    s = settings or FQESettings()
+    scale = _reward_scale(dataset, gamma, s.scale_rewards)
+    buffer = to_d3rlpy_dataset(dataset, reward_scale=scale)
+    starts = dataset.initial_observations if initial_observations is None else initial_observations
+    starts = torch.as_tensor(starts, dtype=torch.float32).numpy()
+    out = {}
+    for name, policy in policies.items():
+        fitted = fit_fqe(dataset, policy, gamma, s, buffer=buffer, exploration_type=exploration_type)
+        values = fitted.value(starts, s.action_samples)
+        n = len(values)
+        out[str(name)] = ValueEstimate.from_returns(str(name), values.tolist(), [math.nan] * n, [0] * n,
+                                                    gamma, seed=s.seed)
+        if progress:
+            print(f"FQE {name}: {out[str(name)].value:.2f} ({fitted.steps} steps, {fitted.time_s:.0f} s, "
+                  f"last TD loss {fitted.losses[-1] if fitted.losses else float('nan'):.4g})", flush=True)
+    return out
+
