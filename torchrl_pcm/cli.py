@@ -219,7 +219,7 @@ def build_parser() -> argparse.ArgumentParser:
             "held-out policies, compare with the simulator's true values; table, JSON and plot.")
     p.add_argument("--out", default=None, help="output directory (default quickstart-out)")
     p.add_argument("--seed", type=int, default=None, help="seed (default 0)")
-    p.add_argument("--max-updates", type=int, default=None, help="training budget per model (default 1500)")
+    p.add_argument("--max-updates", type=int, default=None, help="training budget per model (default 3000)")
     p.add_argument("--episodes", type=int, default=None, help="episodes per behaviour policy (default 10)")
     p.add_argument("--horizon", type=int, default=None, help="OPE horizon (default 1000)")
 
@@ -246,7 +246,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, help="dataset directory (from `collect`)")
     p.add_argument("--out", required=True, help="model file to write")
     p.add_argument("--pam", action="store_true", help="train the policy-agnostic ablation (no encoder)")
-    p.add_argument("--max-updates", type=int, default=None, help="optimizer steps (default 6000)")
+    p.add_argument("--max-updates", type=int, default=None, help="optimizer steps (default 4500)")
     p.add_argument("--max-time", type=float, default=None, help="wall-clock budget in seconds")
     p.add_argument("--seed", type=int, default=None, help="seed (default 0)")
     p.add_argument("--lr", type=float, default=None, help="Adam learning rate (default 1e-3)")

@@ -59,7 +59,7 @@ class QuickstartConfig:
     targets: tuple[str, ...] = DEFAULT_TARGETS
     episodes_per_policy: int = 10
     max_steps: int = 1000
-    max_updates: int = 1500
+    max_updates: int = 3000
     rollouts: int = 10
     horizon: int = 1000
     gamma: float = 0.995

@@ -29,10 +29,13 @@ TRAINER_FORMAT = "torchrl-pcm/trainer"
 
 @dataclasses.dataclass
 class TrainerConfig:
-    """Optimisation settings. The defaults suit 2 CPU cores (about 10 minutes for 200k transitions).
+    """Optimisation settings. The defaults suit a 2-core CPU: about 10 minutes for 200k transitions.
 
     The paper trains with lr 1e-4 for tens of thousands of epochs; on a CPU that is out of reach,
-    so the default uses lr 1e-3 with early stopping. :meth:`gpu` gives a larger-budget setting.
+    so the default uses lr 1e-3 with early stopping: 4500 updates of 32 episodes x 50 steps (7.2M
+    transitions, about 36 passes over 200k) at the measured ~12k transitions/s of the paper's
+    architecture on one thread (``benchmarks/training_speed.py``). :meth:`gpu` gives a
+    larger-budget setting.
 
     Args:
         batch_episodes: episodes per batch (paper: 32).
@@ -57,7 +60,7 @@ class TrainerConfig:
     lr: float = 1e-3
     weight_decay: float = 0.0
     grad_clip: float = 10.0
-    max_updates: int = 6000
+    max_updates: int = 4500
     max_time_s: float | None = None
     eval_every: int = 200
     patience: int = 8
