@@ -13,6 +13,7 @@ from tensordict import TensorDictBase
 from torchrl.record.loggers import get_logger
 from tqdm.auto import tqdm
 
+from torchrl_pcm.data.collect import env_action_bounds
 from torchrl_pcm.objectives import MASK_KEY, PCMLoss, total_loss
 from torchrl_pcm.world_model import (
     EMBEDDING_KEY,
@@ -220,8 +221,9 @@ class Trainer:
         self.model.eval()
         err, count = 0.0, 0.0
         for i in range(0, self.holdout_data.shape[0], batch_size):
-            out = self.loss(self.holdout_data[i:i + batch_size])
-            n = float(self.holdout_data[i:i + batch_size].get(MASK_KEY).sum())
+            batch = self.holdout_data[i:i + batch_size]
+            out = self.loss(batch)
+            n = float(batch.get(MASK_KEY).sum())
             err += float(out["dynamics_mse"]) * n
             count += n
         self.model.train(was_training)
@@ -377,14 +379,7 @@ def action_bounds(dataset) -> tuple[list[float], list[float]]:
     lie inside it, else the data's own range."""
     env_id = getattr(getattr(dataset, "info", None), "env_id", None)
     if env_id:
-        import gymnasium as gym
-
-        env = gym.make(env_id)
-        try:
-            space = env.action_space
-            return [float(x) for x in space.low], [float(x) for x in space.high]
-        finally:
-            env.close()
+        return env_action_bounds(env_id)
     actions = dataset.data.get("action")
     low, high = actions.min(0).values, actions.max(0).values
     if bool((low >= -1).all() and (high <= 1).all()):

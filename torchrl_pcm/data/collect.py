@@ -106,6 +106,29 @@ class DatasetInfo:
         return cls.from_json(td.get_non_tensor(INFO_KEY))
 
 
+def env_action_bounds(env_id: str) -> tuple[list[float], list[float]]:
+    """``(low, high)`` of a gymnasium env's 1-D Box action space, as lists of floats.
+
+    Examples:
+        >>> low, high = env_action_bounds("Hopper-v5")
+        >>> low, high
+        ([-1.0, -1.0, -1.0], [1.0, 1.0, 1.0])
+    """
+    import gymnasium as gym
+
+    try:
+        env = gym.make(env_id)
+    except Exception as err:  # noqa: BLE001 - name the env in the message
+        raise ValueError(f"cannot make env {env_id!r} to find its action bounds: {err}") from err
+    try:
+        space = env.action_space
+    finally:
+        env.close()
+    if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
+        raise ValueError(f"env {env_id!r}: expected a 1-D Box action space, got {space}")
+    return [float(x) for x in space.low], [float(x) for x in space.high]
+
+
 def collect_seeds(seed: int, num_episodes: int) -> list[int]:
     """Reset seeds :func:`collect` uses for global episode indices ``0 .. num_episodes - 1``."""
     return [int(seed) + k for k in range(num_episodes)]

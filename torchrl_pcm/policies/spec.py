@@ -110,19 +110,9 @@ def parse_policy_spec(spec: str) -> tuple[str, list[tuple[str, float, int]], str
 
 
 def _act_dim(env_id: str) -> int:
-    import gymnasium as gym
+    from torchrl_pcm.data.collect import env_action_bounds
 
-    try:
-        env = gym.make(env_id)
-    except Exception as err:  # noqa: BLE001 - name the env in the message
-        raise ValueError(f"cannot make env {env_id!r} to find its action dimension: {err}") from err
-    try:
-        shape = env.action_space.shape
-    finally:
-        env.close()
-    if not shape or len(shape) != 1:
-        raise ValueError(f"env {env_id!r}: expected a 1-D Box action space, got {env.action_space}")
-    return int(shape[0])
+    return len(env_action_bounds(env_id)[0])
 
 
 def _load_torch(path: Path) -> TensorDictModuleBase:
