@@ -9,12 +9,18 @@ import numpy as np
 
 
 def numpy_policy(json_path: Path):
-    """Return f(obs: np.ndarray[..., obs_dim]) -> np.ndarray[..., act_dim] following the README."""
+    """Return f(obs: np.ndarray[..., obs_dim], t=None) -> np.ndarray[..., act_dim] following the
+    README; ``t`` (steps since reset, an int or an array [...]) is needed by time-feature policies."""
     meta = json.loads(Path(json_path).read_text())
     arrays = dict(np.load(Path(json_path).with_suffix(".npz")))
 
-    def f(obs):
+    def f(obs, t=None):
         x = np.asarray(obs, dtype=np.float32)
+        if meta.get("time_feature"):
+            assert t is not None, "a time-feature policy needs t"
+            n = meta["time_feature"]["max_steps"]
+            feature = (1.0 - np.broadcast_to(np.asarray(t, np.float64), x.shape[:-1]) / n)
+            x = np.concatenate([x, feature.astype(np.float32)[..., None]], axis=-1)
         norm = meta.get("obs_norm")
         if norm:
             mean = arrays[norm["mean"]].astype(np.float32)

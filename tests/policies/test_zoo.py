@@ -11,8 +11,10 @@ from torchrl_pcm.policies import load_policy
 from ._helpers import numpy_policy, write_policy
 
 
-def _act(policy, obs):
+def _act(policy, obs, step_count=None):
     td = TensorDict(observation=obs, batch_size=obs.shape[:-1])
+    if step_count is not None:
+        td["step_count"] = torch.as_tensor(step_count, dtype=torch.int64).expand(*obs.shape[:-1], 1)
     return policy(td)["action"]
 
 
@@ -28,7 +30,10 @@ def test_zoo_policies_match_numpy_reference(zoo_dir):
         ref, meta = numpy_policy(path)
         policy = load_policy(path)
         assert isinstance(policy, TensorDictModule)
-        assert policy.in_keys == ["observation"] and policy.out_keys == ["action"]
+        timed = bool(meta["time_feature"])
+        assert policy.in_keys == (["observation", "step_count"] if timed else ["observation"])
+        assert policy.out_keys == ["action"]
+        assert policy.time_feature == (meta["time_feature"]["max_steps"] if timed else None)
         assert policy.env_id == meta["env_id"] == path.parent.name
         assert policy.name == meta["name"]
         assert (policy.obs_dim, policy.act_dim) == (meta["obs_dim"], meta["act_dim"])
@@ -36,14 +41,42 @@ def test_zoo_policies_match_numpy_reference(zoo_dir):
         # out to hit the normalisation clip
         scale = 5.0 if meta["obs_norm"] else 1.0
         obs = (rng.standard_normal((3, 7, meta["obs_dim"])) * scale).astype(np.float32)
-        got = _act(policy, torch.from_numpy(obs))
+        # time-feature policies: several step counts per batch, from the reset to past max_steps
+        steps = rng.integers(0, 1200, size=(3, 7)) if timed else None
+        if timed:
+            steps[0, :4] = [0, 1, 999, 1000]
+        got = _act(policy, torch.from_numpy(obs), None if steps is None else torch.from_numpy(steps)[..., None])
         assert got.dtype == torch.float32 and got.shape == (3, 7, meta["act_dim"])
-        diff = np.abs(got.detach().numpy() - ref(obs)).max()
+        diff = np.abs(got.detach().numpy() - ref(obs, steps)).max()
         assert diff < 1e-5, f"{path}: max abs diff {diff}"
         # unbatched observation
-        single = _act(policy, torch.from_numpy(obs[0, 0]))
+        single = _act(policy, torch.from_numpy(obs[0, 0]), None if steps is None else [int(steps[0, 0])])
         assert single.shape == (meta["act_dim"],)
         assert torch.allclose(single, got[0, 0], atol=1e-6)
+
+
+def test_time_feature_policy(zoo_dir, tmp_path):
+    path = zoo_dir / "Swimmer-v5" / "ppo.json"
+    if not path.is_file():
+        pytest.skip(f"{path} not in this zoo")
+    ref, meta = numpy_policy(path)
+    policy = load_policy(path)
+    obs = np.random.default_rng(1).standard_normal((5, meta["obs_dim"])).astype(np.float32)
+    actions = []
+    for t in (0, 1, 10, 500, 999):
+        got = _act(policy, torch.from_numpy(obs), t).detach().numpy()
+        assert np.abs(got - ref(obs, t)).max() < 1e-5, t
+        actions.append(got)
+    assert np.abs(actions[0] - actions[-1]).max() > 1e-3  # the feature matters
+    with pytest.raises(KeyError, match=r"time feature.*'step_count'.*StepCounter\(\)"):
+        _act(policy, torch.from_numpy(obs))
+    # a synthetic one: normalisation covers obs_dim + 1 values, and a wrong size is named
+    synth = write_policy(tmp_path, time_feature={"max_steps": 50})
+    with pytest.raises(ValueError, match=r"'l0\.w'.*plus 1 for the time feature"):
+        load_policy(synth)
+    for bad in ({"max_steps": 0}, {"steps": 5}, 7):
+        with pytest.raises(ValueError, match="time_feature"):
+            load_policy(write_policy(tmp_path, name="bad", time_feature=bad))
 
 
 def test_path_forms_and_stem(zoo_dir):

@@ -7,6 +7,10 @@ A policy is a pair ``NAME.json`` (how to apply it) + ``NAME.npz`` (float32 array
     for layer in layers:
         x = act(x @ weight.T + bias)                   # act: relu | tanh | clip(-1, 1)
     action = x                                         # [..., act_dim]
+
+With ``"time_feature": {"max_steps": N}`` the input is first extended to
+``concat(observation, [1 - t / N])``, ``t`` read from the TorchRL key ``"step_count"`` (see
+:mod:`torchrl_pcm.policies.time_feature`); the normalisation then covers the extended vector.
 """
 
 from __future__ import annotations
@@ -19,6 +23,10 @@ import numpy as np
 import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
+
+from torchrl_pcm.keys import ACTION, OBSERVATION, STEP_COUNT
+
+from .time_feature import append_time_feature, check_max_steps
 
 FORMAT = "mlp-policy/1"
 ACTIVATIONS = ("relu", "tanh", "clip")
@@ -47,11 +55,16 @@ class MLPPolicyNet(nn.Module):
         activations: one activation name per layer (``"relu"``, ``"tanh"`` or ``"clip"``).
         obs_mean, obs_var: normalisation statistics ``[obs_dim]`` or ``None`` for no normalisation.
         obs_epsilon, obs_clip: the ``epsilon`` and ``clip`` of the normalisation.
+        time_feature: ``max_steps`` of a time feature, or ``None``; with one, ``forward`` takes
+            ``(observation, step_count)`` and the first layer sees ``obs_dim + 1`` inputs.
 
     Examples:
         >>> net = MLPPolicyNet([nn.Linear(4, 2)], ["tanh"])
         >>> net(torch.zeros(5, 3, 4)).shape
         torch.Size([5, 3, 2])
+        >>> timed = MLPPolicyNet([nn.Linear(5, 2)], ["tanh"], time_feature=1000)
+        >>> timed(torch.zeros(3, 4), torch.zeros(3, 1, dtype=torch.long)).shape
+        torch.Size([3, 2])
     """
 
     def __init__(
@@ -62,6 +75,7 @@ class MLPPolicyNet(nn.Module):
         obs_var: torch.Tensor | None = None,
         obs_epsilon: float = 1e-8,
         obs_clip: float = 10.0,
+        time_feature: int | None = None,
     ):
         super().__init__()
         if len(linears) != len(activations):
@@ -80,9 +94,12 @@ class MLPPolicyNet(nn.Module):
             self.obs_mean = self.obs_var = None
         self.obs_epsilon = float(obs_epsilon)
         self.obs_clip = float(obs_clip)
+        self.time_feature = None if time_feature is None else check_max_steps(time_feature)
 
-    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+    def forward(self, observation: torch.Tensor, step_count: torch.Tensor | None = None) -> torch.Tensor:
         x = observation.to(self.layers[0].weight.dtype)
+        if self.time_feature is not None:
+            x = append_time_feature(x, step_count, self.time_feature)
         if self.obs_norm:
             x = (x - self.obs_mean) / torch.sqrt(self.obs_var + self.obs_epsilon)
             x = x.clamp(-self.obs_clip, self.obs_clip)
@@ -116,17 +133,21 @@ def _require(meta: dict, key: str, where: Path):
 
 
 def load_policy(path: str | os.PathLike) -> TensorDictModule:
-    """Load an ``mlp-policy/1`` policy as a ``TensorDictModule`` reading ``"observation"``.
+    """Load an ``mlp-policy/1`` policy as a ``TensorDictModule`` reading ``"observation"``
+    (and ``"step_count"`` for a policy with a time feature).
 
     Args:
         path: the policy's ``.json`` file (its arrays are in the ``.npz`` file beside it); the
             ``.npz`` path or the common stem are accepted too.
 
     Returns:
-        A ``tensordict.nn.TensorDictModule`` with ``in_keys=["observation"]`` and
-        ``out_keys=["action"]`` wrapping an :class:`MLPPolicyNet` (float32, any leading batch
-        dims). The attributes ``name``, ``env_id``, ``obs_dim``, ``act_dim``, ``path`` and
-        ``metadata`` (the parsed JSON) describe the policy.
+        A ``tensordict.nn.TensorDictModule`` with ``in_keys=["observation"]`` (or
+        ``["observation", "step_count"]`` when the JSON has a ``time_feature``: then an input
+        without ``"step_count"`` raises a ``KeyError`` saying to add
+        ``torchrl.envs.StepCounter()`` to the env) and ``out_keys=["action"]`` wrapping an
+        :class:`MLPPolicyNet` (float32, any leading batch dims). The attributes ``name``,
+        ``env_id``, ``obs_dim`` (without the time feature), ``act_dim``, ``time_feature``
+        (``max_steps`` or ``None``), ``path`` and ``metadata`` (the parsed JSON) describe it.
 
     Raises:
         FileNotFoundError: the ``.json`` or ``.npz`` file does not exist.
@@ -157,8 +178,17 @@ def load_policy(path: str | os.PathLike) -> TensorDictModule:
     layers_meta = _require(meta, "layers", json_path)
     if not isinstance(layers_meta, list) or not layers_meta:
         raise ValueError(f"{json_path}: 'layers' must be a non-empty list")
-    if meta.get("time_feature") not in (None, False):
-        raise ValueError(f"{json_path}: 'time_feature' is not supported (expected null)")
+    time_feature = meta.get("time_feature")
+    if time_feature in (None, False):
+        time_feature = None
+    elif not isinstance(time_feature, dict) or "max_steps" not in time_feature:
+        raise ValueError(
+            f"{json_path}: 'time_feature' must be null or {{\"max_steps\": N}}, got {time_feature!r}"
+        )
+    else:
+        time_feature = check_max_steps(time_feature["max_steps"], f"{json_path}: time_feature")
+    # the network's input: the observation, plus the time feature when there is one
+    net_in = obs_dim + (time_feature is not None)
 
     with np.load(npz_path) as npz:
         arrays = {k: npz[k] for k in npz.files}
@@ -176,7 +206,7 @@ def load_policy(path: str | os.PathLike) -> TensorDictModule:
         return torch.as_tensor(np.asarray(a, dtype=np.float32))
 
     linears, acts = [], []
-    in_dim = obs_dim
+    in_dim = net_in
     for i, layer in enumerate(layers_meta):
         act = layer.get("activation")
         if act not in ACTIVATIONS:
@@ -193,7 +223,8 @@ def load_policy(path: str | os.PathLike) -> TensorDictModule:
         if w.ndim != 2 or w.shape[1] != in_dim:
             raise ValueError(
                 f"{npz_path}: array {wkey!r} (layer {i} weight) has shape {tuple(w.shape)}, "
-                f"expected [out, {in_dim}] (obs_dim={obs_dim})"
+                f"expected [out, {in_dim}] (obs_dim={obs_dim}"
+                + (", plus 1 for the time feature)" if time_feature and i == 0 else ")")
             )
         out_dim = int(w.shape[0])
         if i == len(layers_meta) - 1 and out_dim != act_dim:
@@ -213,16 +244,18 @@ def load_policy(path: str | os.PathLike) -> TensorDictModule:
     mean = var = None
     eps, clip = 1e-8, 10.0
     if norm:
-        mean = array(_require(norm, "mean", json_path), (obs_dim,), "obs_norm mean")
-        var = array(_require(norm, "var", json_path), (obs_dim,), "obs_norm var")
+        mean = array(_require(norm, "mean", json_path), (net_in,), "obs_norm mean")
+        var = array(_require(norm, "var", json_path), (net_in,), "obs_norm var")
         eps = float(norm.get("epsilon", 1e-8))
         clip = float(norm.get("clip", 10.0))
-    net = MLPPolicyNet(linears, acts, mean, var, eps, clip)
-    module = TensorDictModule(net, in_keys=["observation"], out_keys=["action"])
+    net = MLPPolicyNet(linears, acts, mean, var, eps, clip, time_feature=time_feature)
+    in_keys = [OBSERVATION] if time_feature is None else [OBSERVATION, STEP_COUNT]
+    module = TensorDictModule(net, in_keys=in_keys, out_keys=[ACTION])
     module.name = str(meta.get("name", json_path.stem))
     module.env_id = meta.get("env_id")
     module.obs_dim = obs_dim
     module.act_dim = act_dim
+    module.time_feature = time_feature
     module.path = str(json_path)
     module.metadata = meta
     return module
