@@ -26,6 +26,7 @@ from tensordict import TensorDict, TensorDictBase
 from tqdm.auto import tqdm
 
 from torchrl_pcm.evaluation.results import ValueEstimate
+from torchrl_pcm.keys import STEP_COUNT
 
 __all__ = [
     "DatasetInfo",
@@ -254,6 +255,8 @@ def _run_episodes(
         rec.update(observation=[], action=[], next_observation=[])
     remaining = n
     while remaining > 0:
+        # steps since reset, as torchrl.envs.StepCounter writes it: time-feature policies read it
+        td.set(STEP_COUNT, slot_t.unsqueeze(-1).clone())
         with torch.no_grad():
             td = policy(td)
         td = env.step(td)

@@ -1,0 +1,85 @@
+"""Time-feature policies (RL-Zoo's TimeFeatureWrapper) read TorchRL's ``"step_count"``: in a real
+TorchRL env with ``StepCounter``, and in the package's own real-env rollouts (``true_value``)."""
+
+import numpy as np
+import pytest
+import torch
+
+from torchrl_pcm.policies import load_policy
+from torchrl_pcm.policies.time_feature import append_time_feature
+
+from ._helpers import numpy_policy
+
+try:
+    from torchrl_pcm.evaluation.true_value import true_value
+except ImportError:  # true_value still in its old home
+    from torchrl_pcm.data.collect import true_value
+
+
+@pytest.fixture
+def swimmer(zoo_dir):
+    path = zoo_dir / "Swimmer-v5" / "ppo.json"
+    if not path.is_file():
+        pytest.skip(f"{path} not in this zoo")
+    return path
+
+
+def test_feature_values_and_shapes():
+    obs = torch.zeros(2, 3, 4)
+    out = append_time_feature(obs, torch.tensor([[0, 1, 2], [1000, 1500, 7]]).unsqueeze(-1), 1000)
+    assert out.shape == (2, 3, 5) and out.dtype == torch.float32
+    expected = (1.0 - np.array([[0, 1, 2], [1000, 1500, 7]], np.float64) / 1000).astype(np.float32)
+    assert np.array_equal(out[..., -1].numpy(), expected)
+    # [*B] step counts are accepted as well as [*B, 1]; unbatched works
+    assert torch.equal(append_time_feature(obs, torch.tensor([[0, 1, 2], [1000, 1500, 7]]), 1000), out)
+    assert append_time_feature(torch.zeros(4), torch.tensor([3]), 10)[-1].item() == pytest.approx(0.7)
+    with pytest.raises(KeyError, match="StepCounter"):
+        append_time_feature(obs, None, 1000)
+
+
+def test_swimmer_in_torchrl_env_with_step_counter(swimmer):
+    """Acting in GymEnv + StepCounter: each action equals the numpy reference with t = the step."""
+    from torchrl.envs import Compose, DoubleToFloat, GymEnv, StepCounter, TransformedEnv
+
+    ref, _ = numpy_policy(swimmer)
+    policy = load_policy(swimmer)
+    env = TransformedEnv(GymEnv("Swimmer-v5"), Compose(DoubleToFloat(), StepCounter()))
+    env.set_seed(0)
+    with torch.no_grad():
+        traj = env.rollout(30, policy)
+    env.close()
+    steps = traj["step_count"].squeeze(-1).numpy()
+    assert np.array_equal(steps, np.arange(30))
+    expected = ref(traj["observation"].numpy(), steps)
+    assert np.abs(traj["action"].numpy() - expected).max() < 1e-5
+
+
+def test_swimmer_collect_and_true_value_match_reference(swimmer):
+    """The shared README's reference for Swimmer-v5 ppo (reset seeds 0..9, gamma 0.995):
+    270 +- 2 undiscounted, 55.0 +- 0.2 discounted.
+
+    ``collect(seed=0)`` resets episode k with seed k, i.e. exactly the README's episodes: its
+    returns reproduce the reference within the stated spread, and every recorded action equals
+    the numpy reference at that step. Five envs for ten episodes, so every env slot is reset
+    mid-run and its step count must restart. ``true_value`` runs ten other episodes: its value
+    agrees with the reference within the reference's spread plus twice its own standard error.
+    """
+    from torchrl_pcm.data import collect
+
+    ref_disc, ref_disc_spread, ref_undisc, ref_undisc_spread = 55.0, 0.2, 270.0, 2.0
+    policy = load_policy(swimmer)
+    data = collect("Swimmer-v5", {"ppo": policy}, 10, max_steps=1000, seed=0, progress=False, num_envs=5)
+    episode = data["episode"].numpy()
+    assert np.array_equal(np.bincount(episode), [1000] * 10)
+    t = np.concatenate([np.arange(n) for n in np.bincount(episode)])  # rows are in step order
+    ref, _ = numpy_policy(swimmer)
+    assert np.abs(data["action"].numpy() - ref(data["observation"].numpy(), t)).max() < 1e-5
+    reward = data["next", "reward"].squeeze(-1).double().numpy()
+    disc = np.bincount(episode, weights=reward * 0.995 ** t)
+    undisc = np.bincount(episode, weights=reward)
+    assert abs(disc.mean() - ref_disc) <= ref_disc_spread, disc.mean()
+    assert abs(undisc.mean() - ref_undisc) <= ref_undisc_spread, undisc.mean()
+
+    est = true_value("Swimmer-v5", policy, 10, gamma=0.995, max_steps=1000, seed=0, num_envs=5)
+    assert est.lengths == [1000] * 10
+    assert abs(est.value - ref_disc) <= ref_disc_spread + 2 * est.stderr, (est.value, est.stderr)
