@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -24,41 +25,98 @@ def value_table(results: Mapping[str, ValueEstimate]) -> str:
     return "\n".join(lines)
 
 
+_MARKERS = "osD^vP*X"
+
+
+def estimates_figure(true_values: Mapping[str, float],
+                     estimates: Mapping[str, Mapping[str, ValueEstimate]],
+                     title: str = "Estimated vs true value"):
+    """The figure :func:`plot_estimates` saves (a ``matplotlib.figure.Figure``, no pyplot state).
+
+    Every policy gets a number: each of its points is labelled with that number, its points
+    (one per model, all at its true value) are joined by a grey line that starts at the identity
+    line (the truth), and a key beside the axes lists number, name, true value and every model's
+    estimate. Points whose estimate is not finite are left out of the axes but listed in the key.
+
+    Examples:
+        >>> est = ValueEstimate.from_returns("pi", [1.0, 3.0], [2.0, 4.0], [10, 10], gamma=0.99)
+        >>> fig = estimates_figure({"pi": 1.5}, {"PCM": {"pi": est}})
+        >>> [t.get_text() for t in fig.axes[0].texts]
+        ['1']
+    """
+    from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
+
+    names = list(true_values)
+    models = list(estimates)
+    n = len(names)
+    fig = Figure(figsize=(9.5, max(5.0, 1.6 + 0.2 * n)))
+    ax, key_ax = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.4, 1.0]})
+    colors = [f"C{i % 10}" for i in range(len(models))]
+    finite = [v for v in true_values.values() if math.isfinite(v)]
+    for i, name in enumerate(names, start=1):
+        x = true_values[name]
+        ys = [estimates[m][name].value for m in models]
+        span = [v for v in (x, *ys) if math.isfinite(v)]
+        if math.isfinite(x) and len(span) > 1:
+            ax.plot([x, x], [min(span), max(span)], color="0.6", lw=1, zorder=1)
+        for j, model in enumerate(models):
+            r = estimates[model][name]
+            if not (math.isfinite(x) and math.isfinite(r.value)):
+                continue
+            finite.append(r.value)
+            low = r.value - r.ci_low if math.isfinite(r.ci_low) else 0.0
+            high = r.ci_high - r.value if math.isfinite(r.ci_high) else 0.0
+            ax.errorbar([x], [r.value], yerr=[[max(low, 0.0)], [max(high, 0.0)]],
+                        fmt=_MARKERS[j % len(_MARKERS)], color=colors[j], capsize=3, zorder=3)
+            # alternate sides, so coinciding points of two models keep both labels readable
+            side = 1 if j % 2 == 0 else -1
+            ax.annotate(str(i), (x, r.value), xytext=(6 * side, 2 - 8 * (j // 2)),
+                        textcoords="offset points", ha="left" if side > 0 else "right",
+                        fontsize=8, color=colors[j], fontweight="bold", zorder=4)
+    lo, hi = (min(finite), max(finite)) if finite else (0.0, 1.0)
+    pad = 0.05 * (hi - lo or 1.0)
+    ax.plot([lo - pad, hi + pad], [lo - pad, hi + pad], "k--", lw=1, zorder=0)
+    # the legend: one entry per model, the identity line and the joining line
+    handles = [Line2D([], [], marker=_MARKERS[j % len(_MARKERS)], color=colors[j], ls="none", label=m)
+               for j, m in enumerate(models)]
+    handles += [Line2D([], [], color="k", ls="--", lw=1, label="estimate = truth"),
+                Line2D([], [], color="0.6", lw=1, label="one policy (number in the key)")]
+    ax.legend(handles=handles, fontsize=8, loc="best")
+    ax.set_xlabel("true value (simulator)")
+    ax.set_ylabel("estimated value (model)")
+    ax.set_title(title)
+
+    width = max([len(name) for name in names] + [6])
+    header = f"{'#':>2}  {'policy':<{width}}  {'true':>8}" + "".join(f"  {m[:8]:>8}" for m in models)
+    rows = [f"{i:>2}  {name:<{width}}  {true_values[name]:>8.1f}"
+            + "".join(f"  {estimates[m][name].value:>8.1f}" for m in models)
+            for i, name in enumerate(names, start=1)]
+    key_ax.axis("off")
+    key_ax.text(0.0, 1.0, "\n".join([header, *rows]), transform=key_ax.transAxes, va="top", ha="left",
+                family="monospace", fontsize=max(5.0, min(8.0, 520.0 / (len(header) + 8))))
+    fig.tight_layout()
+    return fig
+
+
 def plot_estimates(true_values: Mapping[str, float], estimates: Mapping[str, Mapping[str, ValueEstimate]],
                    path: str | Path, title: str = "Estimated vs true value") -> Path:
-    """Scatter of estimated against true value, one colour per model, with the identity line.
+    """Scatter of estimated against true value with the identity line, written as a PNG.
+
+    One colour and marker per model; every point carries its policy's number, the points of one
+    policy are joined by a line, and a key lists the numbers (see :func:`estimates_figure`).
 
     Args:
         true_values: policy name -> true value.
         estimates: model name (e.g. ``"PCM"``) -> policy name -> :class:`ValueEstimate`.
         path: the PNG to write.
+        title: the axes title.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5.5, 5))
-    names = list(true_values)
-    xs = [true_values[n] for n in names]
-    lo, hi = min(xs), max(xs)
-    for model_name, results in estimates.items():
-        ys = [results[n].value for n in names]
-        err = [[results[n].value - results[n].ci_low for n in names],
-               [results[n].ci_high - results[n].value for n in names]]
-        ax.errorbar(xs, ys, yerr=err, fmt="o", capsize=3, label=model_name)
-        lo, hi = min(lo, *ys), max(hi, *ys)
-    pad = 0.05 * (hi - lo or 1.0)
-    ax.plot([lo - pad, hi + pad], [lo - pad, hi + pad], "k--", lw=1, label="estimate = truth")
-    for n, x in zip(names, xs):
-        ax.annotate(n, (x, true_values[n]), fontsize=7, alpha=0.7, xytext=(3, -9), textcoords="offset points")
-    ax.set_xlabel("true value (simulator)")
-    ax.set_ylabel("estimated value (model)")
-    ax.set_title(title)
-    ax.legend()
-    fig.tight_layout()
+    missing = sorted({n for results in estimates.values() for n in true_values if n not in results})
+    if missing:
+        raise ValueError(f"plot_estimates: no estimate for {missing}")
+    fig = estimates_figure(true_values, estimates, title=title)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
-    plt.close(fig)
     return path

@@ -1,0 +1,66 @@
+"""The estimates plot: every point says which policy it is, and the PNG is written."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from torchrl_pcm.evaluation.results import ValueEstimate
+from torchrl_pcm.reporting import estimates_figure, plot_estimates
+
+NAMES = ["hopper_ars_040", "hopper_ars_100", "hopper_ars_160", "hopper_ars_300+gauss=0.2"]
+TRUTH = dict(zip(NAMES, [192.7, 277.4, 465.5, 446.7]))
+PCM = dict(zip(NAMES, [103.7, 172.5, 171.7, 464.2]))
+PAM = dict(zip(NAMES, [380.5, 172.0, 170.2, 454.8]))
+
+
+def _estimates(values: dict[str, float]) -> dict[str, ValueEstimate]:
+    return {n: ValueEstimate.from_returns(n, [v - 5, v + 5], [v, v], [10, 10], gamma=0.99)
+            for n, v in values.items()}
+
+
+def test_every_point_carries_its_policy_number_and_the_key_names_it():
+    fig = estimates_figure(TRUTH, {"PCM": _estimates(PCM), "PAM": _estimates(PAM)}, title="t")
+    ax, key_ax = fig.axes
+    labels = [t.get_text() for t in ax.texts]
+    # one number per point: each policy's number once for PCM and once for PAM
+    assert sorted(labels) == sorted(str(i) for i in range(1, len(NAMES) + 1) for _ in range(2))
+    # each label sits on its point: at the policy's true value and one model's estimate
+    for t in ax.texts:
+        name = NAMES[int(t.get_text()) - 1]
+        x, y = t.xy
+        assert x == pytest.approx(TRUTH[name]) and y in (pytest.approx(PCM[name]), pytest.approx(PAM[name]))
+    # the key lists number, name, truth and both estimates on one line per policy
+    key = "\n".join(t.get_text() for t in key_ax.texts).splitlines()
+    assert "PCM" in key[0] and "PAM" in key[0]
+    for i, name in enumerate(NAMES, start=1):
+        row = next(line for line in key if line.split()[:2] == [str(i), name])
+        assert f"{TRUTH[name]:.1f}" in row and f"{PCM[name]:.1f}" in row and f"{PAM[name]:.1f}" in row
+    # the points of one policy are joined by a vertical line at its true value
+    joins = [line for line in ax.lines if len(set(line.get_xdata())) == 1 and len(line.get_xdata()) == 2]
+    assert sorted(line.get_xdata()[0] for line in joins) == sorted(TRUTH.values())
+    assert ax.get_title() == "t"
+
+
+def test_plot_estimates_writes_a_png(tmp_path):
+    out = plot_estimates(TRUTH, {"PCM": _estimates(PCM)}, tmp_path / "sub" / "estimates.png")
+    assert out == tmp_path / "sub" / "estimates.png"
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
+
+
+def test_non_finite_estimates_are_listed_but_not_drawn(tmp_path):
+    values = dict(PCM, hopper_ars_040=math.nan)
+    est = _estimates({n: v for n, v in values.items() if n != "hopper_ars_040"})
+    est["hopper_ars_040"] = ValueEstimate.from_returns("hopper_ars_040", [math.nan], [math.nan], [3], gamma=0.99)
+    fig = estimates_figure(TRUTH, {"PCM": est})
+    assert "1" not in [t.get_text() for t in fig.axes[0].texts]
+    assert "hopper_ars_040" in fig.axes[1].texts[0].get_text()
+    plot_estimates(TRUTH, {"PCM": est}, tmp_path / "nan.png")
+    assert (tmp_path / "nan.png").stat().st_size > 0
+
+
+def test_a_missing_estimate_is_named():
+    with pytest.raises(ValueError, match="hopper_ars_160"):
+        plot_estimates(TRUTH, {"PCM": {n: e for n, e in _estimates(PCM).items() if n != "hopper_ars_160"}},
+                       "unused.png")
