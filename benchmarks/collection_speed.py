@@ -94,7 +94,7 @@ def main() -> None:
         probe.close()
         name, policy = get_policy(env_id, obs_dim, act_dim)
         # warm-up (imports, first env construction)
-        collect(env_id, {name: policy}, episodes_per_policy=2, max_steps=20, progress=False)
+        collect(env_id, {name: policy}, num_episodes=2, max_steps=20, progress=False)
         t_collect, t_raw = [], []
         # interleaved repeats, best of each: the machine is shared, so the minimum is the most
         # faithful estimate of each method's own cost

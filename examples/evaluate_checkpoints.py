@@ -11,7 +11,7 @@ training run) and an offline dataset, but no access to the real system. This scr
    on it (or loads one with ``--model``);
 4. prints each checkpoint's estimated value and bootstrap interval from ``torchrl_pcm.evaluate``
    (imagined rollouts in the model), and with ``--true-values`` the simulator's Monte-Carlo
-   value from ``torchrl_pcm.data.true_value`` next to it, for comparison only.
+   value from ``torchrl_pcm.evaluation.true_value`` next to it, for comparison only.
 
 Run from the repository root (a few minutes on 2 CPU cores)::
 
@@ -42,7 +42,8 @@ from torch import nn
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 import torchrl_pcm
-from torchrl_pcm.data import TrajectoryDataset, collect, true_value
+from torchrl_pcm.data import TrajectoryDataset, collect
+from torchrl_pcm.evaluation.true_value import true_value
 from torchrl_pcm.metrics import rank_correlation, regret_at_k
 from torchrl_pcm.policies import load_builtin_policy, make_policy
 

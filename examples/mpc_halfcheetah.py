@@ -104,7 +104,7 @@ def main(args: Args) -> None:
 
     # 1. dataset
     policies = behaviour_policies(args)
-    data = collect(args.env_id, policies, episodes_per_policy=args.episodes_per_policy,
+    data = collect(args.env_id, policies, num_episodes=args.episodes_per_policy,
                    max_steps=args.max_steps, seed=args.seed, progress=False)
     dataset = TrajectoryDataset(data)
     print(f"dataset: {len(dataset)} transitions, {dataset.num_episodes} episodes from "

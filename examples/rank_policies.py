@@ -40,7 +40,8 @@ import _args  # the examples' shared Args -> argparse helper (examples/_args.py)
 import torch
 
 import torchrl_pcm
-from torchrl_pcm.data import TrajectoryDataset, collect, true_value
+from torchrl_pcm.data import TrajectoryDataset, collect
+from torchrl_pcm.evaluation.true_value import true_value
 from torchrl_pcm.policies import make_policy
 
 

@@ -37,8 +37,9 @@ from torchrl.data import Bounded
 from torchrl.modules import MLP, NormalParamExtractor, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import IQLLoss, SoftUpdate
 
-from torchrl_pcm.data import TrajectoryDataset, collect, true_value
+from torchrl_pcm.data import TrajectoryDataset, collect
 from torchrl_pcm.evaluation import evaluate
+from torchrl_pcm.evaluation.true_value import true_value
 from torchrl_pcm.policies import make_policy
 from torchrl_pcm.training import Trainer, TrainerConfig, build_model
 from torchrl_pcm.world_model import PolicyConditionedWorldModel

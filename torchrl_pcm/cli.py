@@ -46,7 +46,7 @@ def _print_values(results) -> None:
 def cmd_collect(args) -> None:
     from torchrl_pcm.data import TrajectoryDataset, collect
 
-    data = collect(args.env, _policies(args.policy, args.env), episodes_per_policy=args.episodes,
+    data = collect(args.env, _policies(args.policy, args.env), num_episodes=args.episodes,
                    max_steps=args.max_steps, seed=args.seed, progress=not args.quiet)
     dataset = TrajectoryDataset(data)
     out = dataset.save(args.out, overwrite=args.overwrite)
@@ -54,10 +54,10 @@ def cmd_collect(args) -> None:
 
 
 def cmd_true_value(args) -> None:
-    from torchrl_pcm.data import true_value
+    from torchrl_pcm.evaluation.true_value import true_value
 
     results = {
-        name: true_value(args.env, policy, episodes=args.episodes, gamma=args.gamma,
+        name: true_value(args.env, policy, num_episodes=args.episodes, gamma=args.gamma,
                          max_steps=args.max_steps, seed=args.seed, name=name, progress=not args.quiet)
         for name, policy in _policies(args.policy, args.env).items()
     }
@@ -113,8 +113,8 @@ def _ope_kwargs(args, model, env_id) -> dict:
 
         kwargs["initial_observations"] = TrajectoryDataset.load(args.data)
     elif args.real_starts:
-        from torchrl_pcm.data import make_env
         from torchrl_pcm.envs import observations_from_env
+        from torchrl_pcm.envs.factory import make_env
 
         kwargs["initial_observations"] = observations_from_env(make_env(env_id), args.rollouts, seed=args.seed)
     elif model.initial_observations is None:

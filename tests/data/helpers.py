@@ -72,3 +72,22 @@ def minari_layout(td: TensorDict) -> TensorDict:
     out["info"] = TensorDict({"qpos": torch.randn(n, 4, dtype=torch.float64)}, [n])
     out["next", "info"] = TensorDict({"qpos": torch.randn(n, 4, dtype=torch.float64)}, [n])
     return out
+
+
+def plain_episode(policy, seed, max_steps, env_id="Hopper-v5"):
+    """One episode in a plain gymnasium loop: observations, actions, rewards, flags (numpy)."""
+    import gymnasium as gym
+
+    env = gym.make(env_id)
+    obs, _ = env.reset(seed=seed)
+    rows = []
+    for t in range(max_steps):
+        with torch.no_grad():
+            a = policy.module(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+        nobs, r, term, trunc, _ = env.step(a)
+        rows.append((obs, a, nobs, r, term, trunc or t + 1 == max_steps))
+        obs = nobs
+        if term or trunc:
+            break
+    env.close()
+    return rows

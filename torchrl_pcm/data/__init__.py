@@ -1,16 +1,13 @@
-"""Data: collecting transitions from real envs, ground-truth values, and TrajectoryDataset."""
+"""Data: collecting transitions from real envs, and TrajectoryDataset (validation, episodes,
+format adapters, storage).
 
-from torchrl_pcm.data.collect import (
-    INFO_KEY,
-    TRUE_VALUE_SEED_OFFSET,
-    DatasetInfo,
-    collect,
-    collect_seeds,
-    env_action_bounds,
-    make_env,
-    true_value,
-    true_value_seeds,
-)
+Real-env factories live in :mod:`torchrl_pcm.envs.factory` and ground-truth values in
+:mod:`torchrl_pcm.evaluation.true_value`; this package never imports ``torchrl_pcm.evaluation``.
+"""
+
+import importlib
+
+from torchrl_pcm.data.collect import collect, collect_seeds
 from torchrl_pcm.data.dataset import (
     EPISODE_INDEX_KEY,
     MASK_KEY,
@@ -19,21 +16,31 @@ from torchrl_pcm.data.dataset import (
     DatasetStats,
     TrajectoryDataset,
 )
+from torchrl_pcm.data.info import DatasetInfo
 
 __all__ = [
     "EPISODE_INDEX_KEY",
-    "INFO_KEY",
     "MASK_KEY",
     "TIME_KEY",
-    "TRUE_VALUE_SEED_OFFSET",
     "VALID_NEXT_KEY",
     "DatasetInfo",
     "DatasetStats",
     "TrajectoryDataset",
     "collect",
     "collect_seeds",
-    "env_action_bounds",
-    "make_env",
-    "true_value",
-    "true_value_seeds",
 ]
+
+# Moved elsewhere; still importable from here for one release (resolved lazily, so that
+# importing this package does not import the evaluation package).
+_MOVED = {
+    "make_env": "torchrl_pcm.envs.factory",
+    "env_action_bounds": "torchrl_pcm.envs.factory",
+    "true_value": "torchrl_pcm.evaluation.true_value",
+    "true_value_seeds": "torchrl_pcm.evaluation.true_value",
+}
+
+
+def __getattr__(name: str):
+    if name in _MOVED:
+        return getattr(importlib.import_module(_MOVED[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,4 +1,4 @@
-"""Collect transitions and Monte-Carlo ground-truth values from a real gymnasium env via TorchRL.
+"""Collect transitions from a real gymnasium env via TorchRL, one batch of episodes per policy.
 
 Episodes run batched in one vectorised TorchRL env (a gymnasium ``SyncVectorEnv`` with
 auto-reset disabled, wrapped by :class:`torchrl.envs.GymWrapper`). A slot whose episode ends is
@@ -6,202 +6,55 @@ reset at once, with that next episode's own seed, so every episode is exactly th
 ``gymnasium.make(env_id)`` gives after ``reset(seed=s)``: no auto-reset garbage, no transition
 after an episode's end.
 
-Reset seeds (documented so that independent checks can reproduce them):
-
-* :func:`collect`: the episode with global index ``k`` (``k = policy_id * episodes_per_policy + j``)
-  is reset with ``seed + k``.
-* :func:`true_value`: episode ``i`` is reset with ``seed + TRUE_VALUE_SEED_OFFSET + i``, disjoint
-  from what :func:`collect` uses with the same ``seed`` (for fewer than a million episodes).
+Reset seeds (documented so that independent checks can reproduce them): the episode with global
+index ``k`` (``k = policy_id * num_episodes + j``) is reset with ``seed + k``
+(:func:`collect_seeds`). Ground-truth values
+(:func:`torchrl_pcm.evaluation.true_value.true_value`) use disjoint seeds.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import json
+import importlib
 from collections.abc import Mapping, Sequence
 
-import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDict
 from tqdm.auto import tqdm
 
-from torchrl_pcm.evaluation.results import ValueEstimate
+from torchrl_pcm._deprecation import renamed_kwargs
+from torchrl_pcm.data.info import DatasetInfo
 from torchrl_pcm.keys import STEP_COUNT
 
-__all__ = [
-    "DatasetInfo",
-    "INFO_KEY",
-    "TRUE_VALUE_SEED_OFFSET",
-    "collect",
-    "collect_seeds",
-    "make_env",
-    "true_value",
-    "true_value_seeds",
-]
-
-#: Offset added to the reset seeds of :func:`true_value`, so they never meet :func:`collect`'s.
-TRUE_VALUE_SEED_OFFSET = 1_000_000
-
-#: Where :func:`collect` stores its :class:`DatasetInfo` (a JSON string, non-tensor data).
-INFO_KEY = ("pcm", "info")
+__all__ = ["collect", "collect_seeds"]
 
 _DEFAULT_MAX_ENVS = 32
 
-
-@dataclasses.dataclass
-class DatasetInfo:
-    """Metadata that travels with a dataset (kept through save/load).
-
-    Attributes:
-        env_id: the gymnasium id the data came from, if known.
-        policy_names: name of each ``policy_id`` (index ``i`` names ``policy_id == i``).
-        episodes_per_policy: episodes collected per policy, if collected by :func:`collect`.
-        max_steps: the step limit used when collecting, if known.
-        seed: the base seed of the collection, if known.
-        source: where the data came from (``"collect"``, ``"tensordict"``, ``"replay_buffer"``,
-            ``"d4rl"``, ``"minari"``).
-        extra: free-form JSON-serialisable details.
-
-    Examples:
-        >>> info = DatasetInfo(env_id="Hopper-v5", policy_names=["ppo"])
-        >>> DatasetInfo.from_json(info.to_json()) == info
-        True
-    """
-
-    env_id: str | None = None
-    policy_names: list[str] = dataclasses.field(default_factory=list)
-    episodes_per_policy: int | None = None
-    max_steps: int | None = None
-    seed: int | None = None
-    source: str = "tensordict"
-    extra: dict = dataclasses.field(default_factory=dict)
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: Mapping) -> DatasetInfo:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown DatasetInfo fields {sorted(unknown)}; expected a subset of {sorted(known)}")
-        return cls(**dict(d))
-
-    def to_json(self) -> str:
-        return json.dumps(self.to_dict(), sort_keys=True)
-
-    @classmethod
-    def from_json(cls, s: str) -> DatasetInfo:
-        return cls.from_dict(json.loads(s))
-
-    def attach(self, td: TensorDictBase) -> TensorDictBase:
-        """Store this info inside ``td`` (as non-tensor data under ``("pcm", "info")``)."""
-        td.set_non_tensor(INFO_KEY, self.to_json())
-        return td
-
-    @classmethod
-    def from_tensordict(cls, td: TensorDictBase) -> DatasetInfo | None:
-        """The info attached by :meth:`attach`, or ``None`` when there is none."""
-        if INFO_KEY not in td.keys(include_nested=True):
-            return None
-        return cls.from_json(td.get_non_tensor(INFO_KEY))
+# Names that moved out of this module, still importable from here for one release. Resolved
+# lazily: importing them eagerly would make ``torchrl_pcm.data`` import ``torchrl_pcm.evaluation``.
+_MOVED = {
+    "make_env": "torchrl_pcm.envs.factory",
+    "env_action_bounds": "torchrl_pcm.envs.factory",
+    "true_value": "torchrl_pcm.evaluation.true_value",
+    "true_value_seeds": "torchrl_pcm.evaluation.true_value",
+    "TRUE_VALUE_SEED_OFFSET": "torchrl_pcm.evaluation.true_value",
+    "INFO_KEY": "torchrl_pcm.data.info",
+}
 
 
-def env_action_bounds(env_id: str) -> tuple[list[float], list[float]]:
-    """``(low, high)`` of a gymnasium env's 1-D Box action space, as lists of floats.
-
-    Examples:
-        >>> low, high = env_action_bounds("Hopper-v5")
-        >>> low, high
-        ([-1.0, -1.0, -1.0], [1.0, 1.0, 1.0])
-    """
-    import gymnasium as gym
-
-    try:
-        env = gym.make(env_id)
-    except Exception as err:  # noqa: BLE001 - name the env in the message
-        raise ValueError(f"cannot make env {env_id!r} to find its action bounds: {err}") from err
-    try:
-        space = env.action_space
-    finally:
-        env.close()
-    if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
-        raise ValueError(f"env {env_id!r}: expected a 1-D Box action space, got {space}")
-    return [float(x) for x in space.low], [float(x) for x in space.high]
+def __getattr__(name: str):
+    if name in _MOVED:
+        return getattr(importlib.import_module(_MOVED[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def collect_seeds(seed: int, num_episodes: int) -> list[int]:
-    """Reset seeds :func:`collect` uses for global episode indices ``0 .. num_episodes - 1``."""
-    return [int(seed) + k for k in range(num_episodes)]
-
-
-def true_value_seeds(seed: int, episodes: int) -> list[int]:
-    """Reset seeds :func:`true_value` uses for its ``episodes`` episodes."""
-    return [int(seed) + TRUE_VALUE_SEED_OFFSET + i for i in range(episodes)]
-
-
-def _float32_obs(env):
-    """Cast a gymnasium env's Box observations to float32 at the gymnasium boundary.
-
-    Cheaper than a TorchRL ``DoubleToFloat`` transform on the batched env (one transform call
-    less per step) and the same float32 values.
-    """
-    import gymnasium as gym
-    import numpy as np
-
-    space = env.observation_space
-    if not isinstance(space, gym.spaces.Box) or space.dtype == np.float32:
-        return env
-    low = space.low.astype(np.float32)
-    high = space.high.astype(np.float32)
-    return gym.wrappers.TransformObservation(
-        env, lambda o: np.asarray(o, dtype=np.float32), gym.spaces.Box(low, high, space.shape, np.float32)
-    )
-
-
-def _vector_env(env_id: str, num_envs: int, device):
-    """Batched TorchRL env over a ``SyncVectorEnv`` with auto-reset disabled, float32 obs."""
-    import gymnasium as gym
-    from torchrl.envs import GymWrapper
-
-    venv = gym.vector.SyncVectorEnv(
-        [lambda: _float32_obs(gym.make(env_id)) for _ in range(num_envs)],
-        autoreset_mode=gym.vector.AutoresetMode.DISABLED,
-    )
-    return GymWrapper(venv, device=device)
-
-
-def make_env(env_id: str, num_envs: int = 1, device: str | torch.device = "cpu", seed: int | None = None):
-    """A TorchRL env for a gymnasium id, with float32 observations.
-
-    ``num_envs == 1`` gives ``GymEnv(env_id)`` + ``DoubleToFloat`` (batch size ``[]``);
-    ``num_envs > 1`` gives a vectorised env (batch size ``[num_envs]``) over a gymnasium
-    ``SyncVectorEnv`` with auto-reset disabled (observations cast to float32 inside each
-    gymnasium env): reset finished rows yourself with a ``"_reset"``
-    mask (``env.reset(td, seed=[...])`` seeds each row).
-
-    Args:
-        env_id: a registered gymnasium id, e.g. ``"Hopper-v5"``.
-        num_envs: number of environments stepped together.
-        device: device of the TorchRL tensors.
-        seed: if given, passed to ``env.set_seed`` (rows get ``seed, seed + 1, ...``).
+    """Reset seeds :func:`collect` uses for global episode indices ``0 .. num_episodes - 1``.
 
     Examples:
-        >>> env = make_env("Pendulum-v1", num_envs=2)
-        >>> env.reset()["observation"].dtype, env.batch_size
-        (torch.float32, torch.Size([2]))
+        >>> collect_seeds(5, 3)
+        [5, 6, 7]
     """
-    from torchrl.envs import DoubleToFloat, GymEnv, TransformedEnv
-
-    if num_envs < 1:
-        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-    if num_envs == 1:
-        env = TransformedEnv(GymEnv(env_id, device=device), DoubleToFloat())
-    else:
-        env = _vector_env(env_id, num_envs, device)
-    if seed is not None:
-        env.set_seed(int(seed))
-    return env
+    return [int(seed) + k for k in range(num_episodes)]
 
 
 def _check_policies(policies) -> list[tuple[str, object]]:
@@ -312,10 +165,11 @@ def _run_episodes(
     return {k: v[order] for k, v in out.items()}
 
 
+@renamed_kwargs(episodes_per_policy="num_episodes")
 def collect(
     env_id: str,
     policies: Mapping[str, object],
-    episodes_per_policy: int,
+    num_episodes: int,
     max_steps: int = 1000,
     seed: int = 0,
     progress: bool = True,
@@ -324,7 +178,7 @@ def collect(
 ) -> TensorDict:
     """Roll out each policy in the real env and return all transitions as a flat TensorDict.
 
-    Episode ``k`` (global index, ``k = policy_id * episodes_per_policy + j``) is reset with seed
+    Episode ``k`` (global index, ``k = policy_id * num_episodes + j``) is reset with seed
     ``seed + k``. An episode stops at termination, at the env's own time limit or after
     ``max_steps`` steps (then ``truncated = done = True``). Seeded random policies (modules
     with a ``reset_rng()`` method, such as :class:`~torchrl_pcm.policies.GaussianNoise`) are
@@ -334,11 +188,11 @@ def collect(
         env_id: gymnasium id, e.g. ``"Hopper-v5"``.
         policies: ``{name: module}``; each module reads ``"observation"`` from a TensorDict of
             batch ``[B]`` and writes ``"action"``. ``policy_id`` follows the mapping's order.
-        episodes_per_policy: episodes per policy.
+        num_episodes: episodes per policy (``episodes_per_policy=`` is a deprecated alias).
         max_steps: step limit per episode.
         seed: base reset seed.
         progress: show a tqdm bar (one tick per finished episode).
-        num_envs: envs stepped together (default ``min(episodes_per_policy, 32)``).
+        num_envs: envs stepped together (default ``min(num_episodes, 32)``).
         device: device of the env tensors (the result is on CPU).
 
     Returns:
@@ -353,23 +207,26 @@ def collect(
         >>> from tensordict.nn import TensorDictModule
         >>> pi = TensorDictModule(torch.nn.Sequential(torch.nn.Linear(3, 1), torch.nn.Tanh()),
         ...                       in_keys=["observation"], out_keys=["action"])
-        >>> td = collect("Pendulum-v1", {"lin": pi}, episodes_per_policy=2, max_steps=10, progress=False)
+        >>> td = collect("Pendulum-v1", {"lin": pi}, num_episodes=2, max_steps=10, progress=False)
         >>> td.batch_size, td["episode"].unique().tolist()
         (torch.Size([20]), [0, 1])
     """
     named = _check_policies(policies)
-    if episodes_per_policy < 1:
-        raise ValueError(f"episodes_per_policy must be >= 1, got {episodes_per_policy}")
-    B = int(num_envs or min(episodes_per_policy, _DEFAULT_MAX_ENVS))
+    if num_episodes < 1:
+        raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
+    # imported here: envs/__init__ imports the model env, which data must not need at import
+    from torchrl_pcm.envs.factory import _vector_env
+
+    B = int(num_envs or min(num_episodes, _DEFAULT_MAX_ENVS))
     env = _vector_env(env_id, B, device)
-    total = len(named) * episodes_per_policy
+    total = len(named) * num_episodes
     all_seeds = collect_seeds(seed, total)
     parts = []
     pbar = tqdm(total=total, desc=f"collect {env_id}", unit="ep", disable=not progress)
     try:
         for pid, (_name, pol) in enumerate(named):
-            lo = pid * episodes_per_policy
-            r = _run_episodes(env, pol, all_seeds[lo : lo + episodes_per_policy], max_steps, True, pbar)
+            lo = pid * num_episodes
+            r = _run_episodes(env, pol, all_seeds[lo : lo + num_episodes], max_steps, True, pbar)
             n = r["ep"].shape[0]
             term = r["terminated"].unsqueeze(-1)
             trunc = r["truncated"].unsqueeze(-1) & ~term
@@ -401,74 +258,9 @@ def collect(
     DatasetInfo(
         env_id=env_id,
         policy_names=[n for n, _ in named],
-        episodes_per_policy=int(episodes_per_policy),
+        episodes_per_policy=int(num_episodes),
         max_steps=int(max_steps),
         seed=int(seed),
         source="collect",
     ).attach(td)
     return td
-
-
-def true_value(
-    env_id: str,
-    policy,
-    episodes: int,
-    gamma: float = 0.995,
-    max_steps: int = 1000,
-    seed: int = 0,
-    name: str | None = None,
-    progress: bool = False,
-    num_envs: int | None = None,
-    device: str | torch.device = "cpu",
-) -> ValueEstimate:
-    """Monte-Carlo value of ``policy`` in the real env: mean of ``sum_t gamma^t r_t`` over episodes.
-
-    Episode ``i`` is reset with seed ``seed + TRUE_VALUE_SEED_OFFSET + i`` (see
-    :func:`true_value_seeds`), disjoint from :func:`collect`'s seeds for the same ``seed``.
-
-    Args:
-        env_id: gymnasium id.
-        policy: module reading ``"observation"`` and writing ``"action"``.
-        episodes: number of episodes.
-        gamma: discount.
-        max_steps: step limit per episode.
-        seed: base seed.
-        name: name in the result (default ``"policy"``).
-        progress: tqdm bar over episodes.
-        num_envs: envs stepped together (default ``min(episodes, 32)``).
-        device: device of the env tensors.
-
-    Returns:
-        :class:`~torchrl_pcm.evaluation.ValueEstimate` with per-episode discounted and
-        undiscounted returns and lengths.
-
-    Examples:
-        >>> import torch
-        >>> from tensordict.nn import TensorDictModule
-        >>> zero = TensorDictModule(lambda o: torch.zeros(*o.shape[:-1], 1),
-        ...                         in_keys=["observation"], out_keys=["action"])
-        >>> est = true_value("Pendulum-v1", zero, episodes=2, max_steps=5)
-        >>> est.lengths
-        [5, 5]
-    """
-    if episodes < 1:
-        raise ValueError(f"episodes must be >= 1, got {episodes}")
-    B = int(num_envs or min(episodes, _DEFAULT_MAX_ENVS))
-    env = _vector_env(env_id, B, device)
-    pbar = tqdm(total=episodes, desc=f"true value {env_id}", unit="ep", disable=not progress)
-    try:
-        r = _run_episodes(env, policy, true_value_seeds(seed, episodes), max_steps, False, pbar)
-    finally:
-        pbar.close()
-        env.close()
-    ep = r["ep"].numpy()
-    t = r["t"].numpy().astype(np.float64)
-    rew = r["reward"].reshape(-1).double().numpy()
-    disc = np.zeros(episodes)
-    undisc = np.zeros(episodes)
-    np.add.at(disc, ep, rew * np.power(float(gamma), t))
-    np.add.at(undisc, ep, rew)
-    lengths = np.bincount(ep, minlength=episodes)
-    return ValueEstimate.from_returns(
-        name or "policy", disc, undisc, lengths, gamma=gamma, seed=seed
-    )

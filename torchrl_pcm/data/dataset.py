@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from torchrl_pcm.data.collect import DatasetInfo
+from torchrl_pcm.data.info import DatasetInfo
 
 __all__ = [
     "EPISODE_INDEX_KEY",

@@ -1,0 +1,100 @@
+"""Real environments: TorchRL envs over gymnasium ids, with float32 observations.
+
+:func:`make_env` is the one way the package builds a real env (data collection, ground truth,
+MPC, start states). Batched envs are gymnasium ``SyncVectorEnv``\\ s with auto-reset disabled,
+so the caller resets finished rows with their own seeds and no episode ever sees auto-reset
+garbage.
+"""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = ["env_action_bounds", "make_env"]
+
+
+def env_action_bounds(env_id: str) -> tuple[list[float], list[float]]:
+    """``(low, high)`` of a gymnasium env's 1-D Box action space, as lists of floats.
+
+    Examples:
+        >>> low, high = env_action_bounds("Hopper-v5")
+        >>> low, high
+        ([-1.0, -1.0, -1.0], [1.0, 1.0, 1.0])
+    """
+    import gymnasium as gym
+
+    try:
+        env = gym.make(env_id)
+    except Exception as err:  # noqa: BLE001 - name the env in the message
+        raise ValueError(f"cannot make env {env_id!r} to find its action bounds: {err}") from err
+    try:
+        space = env.action_space
+    finally:
+        env.close()
+    if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
+        raise ValueError(f"env {env_id!r}: expected a 1-D Box action space, got {space}")
+    return [float(x) for x in space.low], [float(x) for x in space.high]
+
+
+def _float32_obs(env):
+    """Cast a gymnasium env's Box observations to float32 at the gymnasium boundary.
+
+    Cheaper than a TorchRL ``DoubleToFloat`` transform on the batched env (one transform call
+    less per step) and the same float32 values.
+    """
+    import gymnasium as gym
+    import numpy as np
+
+    space = env.observation_space
+    if not isinstance(space, gym.spaces.Box) or space.dtype == np.float32:
+        return env
+    low = space.low.astype(np.float32)
+    high = space.high.astype(np.float32)
+    return gym.wrappers.TransformObservation(
+        env, lambda o: np.asarray(o, dtype=np.float32), gym.spaces.Box(low, high, space.shape, np.float32)
+    )
+
+
+def _vector_env(env_id: str, num_envs: int, device):
+    """Batched TorchRL env over a ``SyncVectorEnv`` with auto-reset disabled, float32 obs."""
+    import gymnasium as gym
+    from torchrl.envs import GymWrapper
+
+    venv = gym.vector.SyncVectorEnv(
+        [lambda: _float32_obs(gym.make(env_id)) for _ in range(num_envs)],
+        autoreset_mode=gym.vector.AutoresetMode.DISABLED,
+    )
+    return GymWrapper(venv, device=device)
+
+
+def make_env(env_id: str, num_envs: int = 1, device: str | torch.device = "cpu", seed: int | None = None):
+    """A TorchRL env for a gymnasium id, with float32 observations.
+
+    ``num_envs == 1`` gives ``GymEnv(env_id)`` + ``DoubleToFloat`` (batch size ``[]``);
+    ``num_envs > 1`` gives a vectorised env (batch size ``[num_envs]``) over a gymnasium
+    ``SyncVectorEnv`` with auto-reset disabled (observations cast to float32 inside each
+    gymnasium env): reset finished rows yourself with a ``"_reset"``
+    mask (``env.reset(td, seed=[...])`` seeds each row).
+
+    Args:
+        env_id: a registered gymnasium id, e.g. ``"Hopper-v5"``.
+        num_envs: number of environments stepped together.
+        device: device of the TorchRL tensors.
+        seed: if given, passed to ``env.set_seed`` (rows get ``seed, seed + 1, ...``).
+
+    Examples:
+        >>> env = make_env("Pendulum-v1", num_envs=2)
+        >>> env.reset()["observation"].dtype, env.batch_size
+        (torch.float32, torch.Size([2]))
+    """
+    from torchrl.envs import DoubleToFloat, GymEnv, TransformedEnv
+
+    if num_envs < 1:
+        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+    if num_envs == 1:
+        env = TransformedEnv(GymEnv(env_id, device=device), DoubleToFloat())
+    else:
+        env = _vector_env(env_id, num_envs, device)
+    if seed is not None:
+        env.set_seed(int(seed))
+    return env
