@@ -3,13 +3,13 @@
 For each model, in one process and interleaved:
 
 - ``plan``: one call of :class:`torchrl_pcm.planning.CEMController` (one real action: the real
-  encoder update, ``iterations`` rounds of truncated-normal sampling, ``horizon`` model steps
+  encoder update, ``optim_steps`` rounds of truncated-normal sampling, ``planning_horizon`` steps
   on all candidates, elite selection and the smoothed update);
-- ``raw``: the bare floor, ``iterations x horizon`` calls of ``model.step`` at batch
-  ``[1, candidates]`` with the same modules, the encoder state tiled the same way, pre-sampled
+- ``raw``: the bare floor, ``optim_steps x planning_horizon`` bare model calls (dynamics head and
+  encoder update on plain tensors) at batch ``[1, num_candidates]`` with the same modules, the encoder state tiled the same way, pre-sampled
   actions, eval mode and no autograd.
 
-The ratio ``plan / raw`` is the planner's overhead (target <= 1.3). Each model runs a
+The ratio ``plan / raw`` is the planner's overhead (target <= 1.1). Each model runs a
 one-iteration warm-up pair, then ``--repeats`` pairs, alternating which of the two goes first;
 the table shows medians of the process CPU time (``time.process_time``; with one torch thread
 it is the compute itself and hardly moved by other processes on a shared machine) and of the
@@ -33,40 +33,41 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_pcm.planning import CEMController, MujocoDynamics, WorldModelDynamics
-from torchrl_pcm.world_model import EncoderState, PolicyConditionedWorldModel, WorldModelConfig
+from torchrl_pcm.world_model import PolicyConditionedWorldModel, WorldModelConfig
 
 ENV = "HalfCheetah-v5"
 OBS_DIM, ACT_DIM = 17, 6
 SMALL = dict(hidden_size=64, encoder_hidden_size=32, embedding_size=16, decoder_hidden_size=64)
 
 
-def raw_steps(model, obs, history, actions, iterations):
-    """The floor: iterations x horizon model.step calls on the [1, K] candidate batch."""
+def raw_steps(model, obs, history, actions, optim_steps):
+    """The floor: optim_steps x planning_horizon bare model calls (dynamics head + encoder
+    update, plain tensors) on the [1, K] candidate batch."""
     K, H = actions.shape[1], actions.shape[2]
     with torch.no_grad():
-        for _ in range(iterations):
+        for _ in range(optim_steps):
             o = obs[:, None].expand(1, K, OBS_DIM)
-            s = None
-            if history is not None:
-                s = EncoderState(history.hidden[:, None].expand(1, K, *history.hidden.shape[1:]),
-                                 history.embedding[:, None].expand(1, K, history.embedding.shape[-1]))
+            s = None if history is None else history.unsqueeze(1).expand(1, K)
             for t in range(H):
-                o, _, _, s = model.step(o, actions[:, :, t], s)
+                a = actions[:, :, t]
+                pred = model.predict(o, a, None if s is None else s["embedding"])
+                s = model.advance(s, o, a)
+                o = o + pred.loc[..., :OBS_DIM] * model.delta_std + model.delta_mean
 
 
 def bench_model(name, model, args):
     model.eval()
-    ctrl = CEMController(WorldModelDynamics(model, env_id=ENV), horizon=args.horizon,
-                         num_candidates=args.candidates, num_elites=args.elites,
-                         iterations=args.iterations, seed=0)
+    ctrl = CEMController(WorldModelDynamics(model, env_id=ENV), planning_horizon=args.planning_horizon,
+                         num_candidates=args.num_candidates, top_k=args.top_k,
+                         optim_steps=args.optim_steps, seed=0)
     g = torch.Generator().manual_seed(0)
     obs_seq = torch.randn(args.repeats + 2, OBS_DIM, generator=g)
-    actions = torch.rand(1, args.candidates, args.horizon, ACT_DIM, generator=g) * 2 - 1
+    actions = torch.rand(1, args.num_candidates, args.planning_horizon, ACT_DIM, generator=g) * 2 - 1
     history = model.initial_state((1,))
     # warm-up (lazy allocations, first-call costs) with a single CEM iteration
-    ctrl.iterations = 1
+    ctrl.optim_steps = 1
     ctrl(TensorDict({"observation": obs_seq[-1]}, []))
-    ctrl.iterations = args.iterations
+    ctrl.optim_steps = args.optim_steps
     raw_steps(model, obs_seq[-1][None], history, actions, 1)
     wall = {"plan": [], "raw": []}
     cpu = {"plan": [], "raw": []}
@@ -78,7 +79,7 @@ def bench_model(name, model, args):
             if which == "plan":
                 ctrl(td)
             else:
-                raw_steps(model, obs_seq[i][None], history, actions, args.iterations)
+                raw_steps(model, obs_seq[i][None], history, actions, args.optim_steps)
             wall[which].append(time.perf_counter() - w0)
             cpu[which].append(time.process_time() - c0)
     params = sum(p.numel() for p in model.parameters())
@@ -93,21 +94,21 @@ def bench_model(name, model, args):
 def bench_true(args):
     dyn = MujocoDynamics(ENV)
     g = torch.Generator().manual_seed(0)
-    n_cand = max(1, args.true_steps // args.horizon)
-    actions = torch.rand(1, n_cand, args.horizon, ACT_DIM, generator=g) * 2 - 1
+    n_cand = max(1, args.true_steps // args.planning_horizon)
+    actions = torch.rand(1, n_cand, args.planning_horizon, ACT_DIM, generator=g) * 2 - 1
     state = dyn.initial(torch.zeros(1, OBS_DIM))
     t0 = time.perf_counter()
     dyn.rollout(state, actions)
-    per_step = (time.perf_counter() - t0) / (n_cand * args.horizon)
-    return per_step, per_step * args.iterations * args.candidates * args.horizon
+    per_step = (time.perf_counter() - t0) / (n_cand * args.planning_horizon)
+    return per_step, per_step * args.optim_steps * args.num_candidates * args.planning_horizon
 
 
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--candidates", type=int, default=500)
-    p.add_argument("--horizon", type=int, default=30)
-    p.add_argument("--iterations", type=int, default=25)
-    p.add_argument("--elites", type=int, default=50)
+    p.add_argument("--num-candidates", type=int, default=500)
+    p.add_argument("--planning-horizon", type=int, default=30)
+    p.add_argument("--optim-steps", type=int, default=25)
+    p.add_argument("--top-k", type=int, default=50)
     p.add_argument("--repeats", type=int, default=2, help="timed calls per model (after a warm-up)")
     p.add_argument("--threads", type=int, default=1, help="torch.set_num_threads (1 avoids oversubscription)")
     p.add_argument("--true-steps", type=int, default=3000, help="simulator steps to time (0: skip)")
@@ -115,8 +116,8 @@ def main():
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    print(f"HalfCheetah-v5 shapes, {args.candidates} candidates, horizon {args.horizon}, "
-          f"{args.iterations} iterations, {args.elites} elites, torch threads {args.threads}")
+    print(f"HalfCheetah-v5 shapes, {args.num_candidates} candidates, horizon {args.planning_horizon}, "
+          f"{args.optim_steps} iterations, {args.top_k} elites, torch threads {args.threads}")
     builders = {
         "pcm": lambda: WorldModelConfig(OBS_DIM, ACT_DIM),
         "pam": lambda: WorldModelConfig(OBS_DIM, ACT_DIM, policy_conditioned=False),
@@ -128,7 +129,7 @@ def main():
         if name not in builders:
             raise SystemExit(f"unknown model {name!r}; expected one of {sorted(builders)}")
         rows.append(bench_model(name, PolicyConditionedWorldModel(builders[name]()), args))
-    print("\n| model | params | plan s/action (CPU / wall) | raw model.step s (CPU / wall) "
+    print("\n| model | params | plan s/action (CPU / wall) | raw model compute s (CPU / wall) "
           "| plan / raw (CPU) | plan / raw (wall) |")
     print("|---|---|---|---|---|---|")
     for r in rows:

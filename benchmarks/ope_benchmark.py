@@ -43,12 +43,12 @@ import torch
 
 from torchrl_pcm.data import TrajectoryDataset, collect, true_value
 from torchrl_pcm.evaluation import evaluate
-from torchrl_pcm.evaluation.metrics import summarize
 from torchrl_pcm.evaluation.results import ValueEstimate
+from torchrl_pcm.metrics import summarize
 from torchrl_pcm.policies import make_policy
 from torchrl_pcm.policies.spec import parse_policy_spec
 from torchrl_pcm.reporting import plot_estimates
-from torchrl_pcm.training import Trainer, TrainerConfig, build_model
+from torchrl_pcm.training import TrainingConfig, WorldModelTrainer, build_model
 
 METHODS = ("PCM", "PAM", "FQE")
 METRICS = ("absolute_error", "rank_correlation", "regret@1")
@@ -318,13 +318,13 @@ def run_benchmark(c: BenchmarkConfig) -> dict:
             t = time.perf_counter()
             torch.manual_seed(seed)
             model = build_model(dataset, policy_conditioned=kind == "PCM", **c.model)
-            tc = TrainerConfig(max_updates=c.max_updates, max_time_s=c.max_time_s, seed=seed,
+            tc = TrainingConfig(max_updates=c.max_updates, max_time_s=c.max_time_s, seed=seed,
                                batch_episodes=c.batch_episodes, lr=c.lr,
                                action_weight=c.action_weight if kind == "PCM" else 0.0,
                                eval_every=max(1, min(200, c.max_updates // 4)),
                                patience=10**6, progress=c.progress, logger=None,
                                checkpoint_every=0)
-            trainer = Trainer(model, dataset, tc, out_dir=None)
+            trainer = WorldModelTrainer(model, dataset, tc, out_dir=None)
             model = trainer.fit()
             model.save(out / f"seed{seed}" / f"{kind.lower()}.pt")
             t_train = time.perf_counter() - t

@@ -16,7 +16,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_pcm.data import TrajectoryDataset
-from torchrl_pcm.training import Trainer, TrainerConfig, build_model
+from torchrl_pcm.training import TrainingConfig, WorldModelTrainer, build_model
 
 
 def synthetic_dataset(episodes: int, length: int, obs_dim: int = 11, act_dim: int = 3) -> TrajectoryDataset:
@@ -41,12 +41,12 @@ def synthetic_dataset(episodes: int, length: int, obs_dim: int = 11, act_dim: in
 def measure(dataset, conditioned: bool, updates: int, eval_every: int) -> dict:
     torch.manual_seed(0)
     model = build_model(dataset, policy_conditioned=conditioned)
-    config = TrainerConfig(max_updates=updates, eval_every=eval_every, patience=10**6, progress=False,
+    config = TrainingConfig(max_updates=updates, eval_every=eval_every, patience=10**6, progress=False,
                            logger="csv", checkpoint_every=0)
     import tempfile
 
     with tempfile.TemporaryDirectory() as out:
-        trainer = Trainer(model, dataset, config, out_dir=out)
+        trainer = WorldModelTrainer(model, dataset, config, out_dir=out)
         t = time.perf_counter()
         trainer.fit()
         total = time.perf_counter() - t

@@ -117,7 +117,7 @@ def main(a: Args) -> dict:
     if a.model:
         model = torchrl_pcm.PolicyConditionedWorldModel.load(a.model)
     else:
-        config = torchrl_pcm.TrainerConfig(max_updates=a.max_updates, seed=a.seed, logger=None,
+        config = torchrl_pcm.TrainingConfig(max_updates=a.max_updates, seed=a.seed, logger=None,
                                            progress=a.progress)
         model = torchrl_pcm.train(dataset, config=config, hidden_size=128, encoder_hidden_size=64,
                                   embedding_size=16, decoder_hidden_size=128)

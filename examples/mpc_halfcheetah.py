@@ -19,7 +19,7 @@ as good, in truth, as the true-dynamics planner's.
 Settings. The defaults run in a few minutes on 2 CPU cores (small networks, a short training
 budget, 1 episode of 100 steps, horizon 10, 64 candidates, 3 iterations); a model trained this
 briefly plans much worse than the simulator, so expect PCM/PAM far below "true". The paper's
-settings are ``--horizon 30 --candidates 500 --elites 50 --iterations 25 --mpc-steps 1000``
+settings are ``--planning-horizon 30 --num-candidates 500 --top-k 50 --optim-steps 25 --mpc-steps 1000``
 with models trained to convergence on a large dataset (``--model-size paper
 --episodes-per-policy 20 --max-steps 1000 --train-updates 20000``): about 5 s per action for
 PCM and ~20 s for the true simulator on one CPU core (see docs/benchmarks.md), i.e. hours per
@@ -50,10 +50,10 @@ class Args:
     train_updates: int = 400  # optimiser steps per model
     mpc_episodes: int = 1
     mpc_steps: int = 100  # real steps per MPC episode (paper: 1000)
-    horizon: int = 10  # paper: 30
-    candidates: int = 64  # paper: 500
-    elites: int = 8  # paper: 50
-    iterations: int = 3  # paper: 25
+    planning_horizon: int = 10  # paper: 30
+    num_candidates: int = 64  # paper: 500
+    top_k: int = 8  # paper: 50
+    optim_steps: int = 3  # paper: 25
     alpha: float = 0.1  # paper: 0.1
     regret_every: int = 5  # compute the regret every this many real steps
     seed: int = 0
@@ -97,7 +97,7 @@ def main(args: Args) -> None:
 
     from torchrl_pcm.data import TrajectoryDataset, collect
     from torchrl_pcm.planning import run_mpc_comparison
-    from torchrl_pcm.training import TrainerConfig, train
+    from torchrl_pcm.training import TrainingConfig, train
 
     torch.set_num_threads(args.threads)
     start = time.perf_counter()
@@ -112,7 +112,7 @@ def main(args: Args) -> None:
 
     # 2. models
     sizes = SMALL if args.model_size == "small" else {}
-    config = TrainerConfig(max_updates=args.train_updates, eval_every=max(args.train_updates // 4, 1),
+    config = TrainingConfig(max_updates=args.train_updates, eval_every=max(args.train_updates // 4, 1),
                            seed=args.seed, progress=False, logger=None)
     models = {}
     for name, conditioned in (("pcm", True), ("pam", False)):
@@ -123,8 +123,8 @@ def main(args: Args) -> None:
     # 3. MPC with PCM, PAM and the true dynamics, same episodes and seeds
     result = run_mpc_comparison(
         args.env_id, models, episodes=args.mpc_episodes, steps=args.mpc_steps,
-        horizon=args.horizon, candidates=args.candidates, elites=args.elites,
-        iterations=args.iterations, alpha=args.alpha, regret_every=args.regret_every,
+        planning_horizon=args.planning_horizon, num_candidates=args.num_candidates,
+        top_k=args.top_k, optim_steps=args.optim_steps, alpha=args.alpha, regret_every=args.regret_every,
         seed=args.seed, log=print,
     )
 

@@ -109,7 +109,7 @@ def main(a: Args) -> dict:
                                                 seed=a.seed, progress=a.progress))
             dataset.save(out / "data", overwrite=True)
         print(f"dataset: {dataset.num_episodes} episodes, {len(dataset)} transitions")
-        config = torchrl_pcm.TrainerConfig(max_updates=a.max_updates, seed=a.seed, logger=None,
+        config = torchrl_pcm.TrainingConfig(max_updates=a.max_updates, seed=a.seed, logger=None,
                                            progress=a.progress)
         model = torchrl_pcm.train(dataset, config=config, hidden_size=128, encoder_hidden_size=64,
                                   embedding_size=16, decoder_hidden_size=128)

@@ -41,7 +41,7 @@ from torchrl_pcm.data import TrajectoryDataset, collect
 from torchrl_pcm.evaluation import evaluate
 from torchrl_pcm.evaluation.true_value import true_value
 from torchrl_pcm.policies import make_policy
-from torchrl_pcm.training import Trainer, TrainerConfig, build_model
+from torchrl_pcm.training import TrainingConfig, WorldModelTrainer, build_model
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
 ZOO = Path(__file__).resolve().parents[1].parent / "shared" / "zoo"
@@ -184,9 +184,9 @@ def world_model(a: Args, kind: str, dataset: TrajectoryDataset) -> PolicyConditi
         return PolicyConditionedWorldModel.load(Path(a.run_dir) / "seed0" / f"{kind.lower()}.pt")
     torch.manual_seed(a.seed)
     model = build_model(dataset, policy_conditioned=kind == "PCM", **dict(a.model))
-    cfg = TrainerConfig(max_updates=a.model_updates, seed=a.seed, logger=None, progress=False,
+    cfg = TrainingConfig(max_updates=a.model_updates, seed=a.seed, logger=None, progress=False,
                         eval_every=max(1, a.model_updates // 4), patience=10**6, checkpoint_every=0)
-    return Trainer(model, dataset, cfg).fit()
+    return WorldModelTrainer(model, dataset, cfg).fit()
 
 
 def estimate(a: Args, kind: str, dataset, candidates: dict) -> dict[str, float]:

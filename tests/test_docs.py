@@ -164,7 +164,7 @@ def test_cli_coverage_check_catches_omissions():
 
 # ---------------------------------------------------------------------------- API page coverage
 # modules that only re-export another module's names (documented there)
-REEXPORT_MODULES = {"torchrl_pcm.metrics": "torchrl_pcm.evaluation.metrics"}
+REEXPORT_MODULES: dict[str, str] = {}
 
 
 def _public_modules() -> list[str]:

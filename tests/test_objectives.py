@@ -105,10 +105,15 @@ def test_returns_detached_state_for_truncated_bptt():
     loss = PCMLoss(model)
     td = chunk(T=8)
     first = loss(td[:, :4])
-    second = loss(td[:, 4:], state=(first["pcm", "hidden"], first["pcm", "embedding"]))
+    rest = td[:, 4:].clone()
+    # the carried state enters as TensorDict entries at step 0 (an expanded view, TorchRL-style)
+    rest.set("pcm", rest.get("pcm").update(first["pcm"].unsqueeze(1).expand(*rest.shape)))
+    second = loss(rest)
     _, last = model.sequence(td["observation"], td["action"])
-    torch.testing.assert_close(second["pcm", "hidden"], last.hidden)
+    torch.testing.assert_close(second["pcm", "hidden"], last["hidden"])
     assert not first["pcm", "hidden"].requires_grad
+    # without the entries the chunk would restart its episodes: a different state
+    assert not torch.allclose(loss(td[:, 4:])["pcm", "hidden"], last["hidden"])
 
 
 def test_termination_head_is_trained_with_bce():

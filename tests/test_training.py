@@ -9,14 +9,14 @@ import torch
 from torchrl_pcm.data import TrajectoryDataset, collect
 from torchrl_pcm.objectives import PCMLoss
 from torchrl_pcm.policies import RandomPolicy, ZeroPolicy, load_builtin_policy
-from torchrl_pcm.training import Trainer, TrainerConfig, build_model, train
+from torchrl_pcm.training import TrainingConfig, WorldModelTrainer, build_model, train
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
 SMALL = dict(hidden_size=64, encoder_hidden_size=32, embedding_size=16, decoder_hidden_size=64)
 
 
 def quiet(**kw):
-    return TrainerConfig(**{"progress": False, "logger": None, "batch_episodes": 8, "chunk_len": 25,
+    return TrainingConfig(**{"progress": False, "logger": None, "batch_episodes": 8, "chunk_len": 25,
                             "eval_every": 20, **kw})
 
 
@@ -39,7 +39,7 @@ def two_policy_data():
 def test_loss_falls_on_real_data(hopper_data):
     torch.manual_seed(0)
     model = build_model(hopper_data, **SMALL)
-    trainer = Trainer(model, hopper_data, quiet(max_updates=120))
+    trainer = WorldModelTrainer(model, hopper_data, quiet(max_updates=120))
     before = trainer.holdout_error()
     trainer.fit()
     assert trainer.best_score < 0.5 * before
@@ -78,14 +78,14 @@ def test_resume_gives_the_same_result_as_an_uninterrupted_run(hopper_data, tmp_p
     # chunk_len 30 and updates 25: the interruption falls in the middle of a batch's episodes
     cfg = dict(max_updates=50, chunk_len=30, eval_every=25, checkpoint_every=25, seed=2)
     torch.manual_seed(2)
-    full = Trainer(build_model(hopper_data, **SMALL), hopper_data, quiet(**cfg), out_dir=tmp_path / "full").fit()
+    full = WorldModelTrainer(build_model(hopper_data, **SMALL), hopper_data, quiet(**cfg), out_dir=tmp_path / "full").fit()
 
     torch.manual_seed(2)
-    first = Trainer(build_model(hopper_data, **SMALL), hopper_data, quiet(**{**cfg, "max_updates": 25}),
+    first = WorldModelTrainer(build_model(hopper_data, **SMALL), hopper_data, quiet(**{**cfg, "max_updates": 25}),
                     out_dir=tmp_path / "part")
     first.fit()
     assert first._batch is not None  # really interrupted mid-episode
-    resumed = Trainer.resume(tmp_path / "part" / "last.pt", hopper_data, max_updates=50)
+    resumed = WorldModelTrainer.resume(tmp_path / "part" / "last.pt", hopper_data, max_updates=50)
     assert resumed.updates == 25
     model = resumed.fit()
     for key, value in full.state_dict().items():
@@ -94,7 +94,7 @@ def test_resume_gives_the_same_result_as_an_uninterrupted_run(hopper_data, tmp_p
 
 
 def test_best_weights_restored_and_checkpoints_load(hopper_data, tmp_path):
-    trainer = Trainer(build_model(hopper_data, **SMALL), hopper_data, quiet(max_updates=60), out_dir=tmp_path)
+    trainer = WorldModelTrainer(build_model(hopper_data, **SMALL), hopper_data, quiet(max_updates=60), out_dir=tmp_path)
     model = trainer.fit()
     best = PolicyConditionedWorldModel.load(tmp_path / "best.pt").eval()
     for key, value in best.state_dict().items():
@@ -106,7 +106,7 @@ def test_best_weights_restored_and_checkpoints_load(hopper_data, tmp_path):
 
 
 def test_early_stopping_stops_before_the_budget(hopper_data):
-    trainer = Trainer(build_model(hopper_data, **SMALL), hopper_data,
+    trainer = WorldModelTrainer(build_model(hopper_data, **SMALL), hopper_data,
                       quiet(max_updates=10_000, lr=0.0, eval_every=5, patience=2))
     trainer.fit()
     assert trainer.updates == 15  # first evaluation is the best; two more without improvement
@@ -120,18 +120,18 @@ def test_pam_trains_and_has_no_action_term(hopper_data):
 
 
 def test_csv_logger_writes_metrics(hopper_data, tmp_path):
-    Trainer(build_model(hopper_data, **SMALL), hopper_data,
+    WorldModelTrainer(build_model(hopper_data, **SMALL), hopper_data,
             quiet(max_updates=50, logger="csv"), out_dir=tmp_path).fit()
     files = {p.name for p in tmp_path.rglob("*.csv")}
     assert any("dynamics_mse" in name for name in files), files
 
 
 def test_resume_refuses_other_data(hopper_data, two_policy_data, tmp_path):
-    Trainer(build_model(hopper_data, **SMALL), hopper_data, quiet(max_updates=5), out_dir=tmp_path).fit()
+    WorldModelTrainer(build_model(hopper_data, **SMALL), hopper_data, quiet(max_updates=5), out_dir=tmp_path).fit()
     with pytest.raises(ValueError, match="different dataset"):
-        Trainer.resume(tmp_path / "last.pt", two_policy_data)
+        WorldModelTrainer.resume(tmp_path / "last.pt", two_policy_data)
     with pytest.raises(ValueError, match="best.pt is not a torchrl-pcm trainer checkpoint"):
-        Trainer.resume(tmp_path / "best.pt", hopper_data)
+        WorldModelTrainer.resume(tmp_path / "best.pt", hopper_data)
 
 
 def test_action_bounds_come_from_the_env(hopper_data):
@@ -142,6 +142,6 @@ def test_action_bounds_come_from_the_env(hopper_data):
 
 def test_config_errors_are_named():
     with pytest.raises(ValueError, match="chunk_len"):
-        TrainerConfig(chunk_len=0)
+        TrainingConfig(chunk_len=0)
     with pytest.raises(ValueError, match="holdout_fraction"):
-        TrainerConfig(holdout_fraction=1.0)
+        TrainingConfig(holdout_fraction=1.0)

@@ -4,13 +4,10 @@ from __future__ import annotations
 
 import pytest
 import torch
+from tensordict import TensorDict, TensorDictBase
 
 from torchrl_pcm.nn import ResidualBlock, SoftClampedLogVar
-from torchrl_pcm.world_model import (
-    EncoderState,
-    PolicyConditionedWorldModel,
-    WorldModelConfig,
-)
+from torchrl_pcm.world_model import PolicyConditionedWorldModel, WorldModelConfig
 
 OBS, ACT = 5, 2
 
@@ -30,6 +27,16 @@ def random_stats():
     }
 
 
+def step(model, obs, act, state, **kwargs):
+    """One raw prediction through the model's TensorDict forward, unpacked."""
+    td = TensorDict({"observation": obs, "action": act}, batch_size=obs.shape[:-1])
+    if state is not None:
+        td.set("pcm", state)
+    out = model(td, **kwargs)
+    return (out["next", "observation"], out["next", "reward"],
+            out.get(("next", "pcm", "termination_prob"), None), out.get(("next", "pcm"), None))
+
+
 @pytest.fixture
 def model():
     return PolicyConditionedWorldModel(small_config(), stats=random_stats()).eval()
@@ -38,19 +45,19 @@ def model():
 def test_shapes_in_step_mode_with_any_batch_dims(model):
     for batch in [(), (3,), (2, 4)]:
         state = model.initial_state(batch)
-        assert state.hidden.shape == (*batch, 3, 16)
-        assert state.embedding.shape == (*batch, 8)
+        assert state["hidden"].shape == (*batch, 3, 16)
+        assert state["embedding"].shape == (*batch, 8)
         obs, act = torch.randn(*batch, OBS), torch.rand(*batch, ACT)
-        next_obs, reward, term, new_state = model.step(obs, act, state)
+        next_obs, reward, term, new_state = step(model, obs, act, state)
         assert next_obs.shape == (*batch, OBS) and reward.shape == (*batch, 1)
         assert term is None
-        assert new_state.hidden.shape == state.hidden.shape
+        assert new_state["hidden"].shape == state["hidden"].shape
 
 
 def test_shapes_in_sequence_mode(model):
     emb, last = model.sequence(torch.randn(4, 9, OBS), torch.rand(4, 9, ACT))
     assert emb.shape == (4, 9, 8)
-    assert last.hidden.shape == (4, 3, 16) and last.embedding.shape == (4, 8)
+    assert last["hidden"].shape == (4, 3, 16) and last["embedding"].shape == (4, 8)
     pred = model.predict(torch.randn(4, 9, OBS), torch.rand(4, 9, ACT), emb)
     assert pred.loc.shape == (4, 9, OBS + 1) and pred.logvar.shape == (4, 9, OBS + 1)
 
@@ -61,11 +68,11 @@ def test_step_mode_equals_sequence_mode(model):
     pred = model.predict(obs, act, emb)
     state = model.initial_state((3,))
     for t in range(12):
-        step_pred = model.predict(obs[:, t], act[:, t], state.embedding)
+        step_pred = model.predict(obs[:, t], act[:, t], state["embedding"])
         torch.testing.assert_close(step_pred.loc, pred.loc[:, t], atol=1e-5, rtol=1e-5)
         torch.testing.assert_close(step_pred.logvar, pred.logvar[:, t], atol=1e-5, rtol=1e-5)
         state = model.advance(state, obs[:, t], act[:, t])
-    torch.testing.assert_close(state.hidden, last.hidden, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(state["hidden"], last["hidden"], atol=1e-5, rtol=1e-5)
 
 
 def test_chunked_sequence_carrying_state_equals_one_pass(model):
@@ -89,39 +96,39 @@ def test_embedding_at_t_never_sees_current_action(model):
 def test_step_denormalises_predictions(model):
     obs, act = torch.randn(4, OBS), torch.rand(4, ACT)
     state = model.initial_state((4,))
-    pred = model.predict(obs, act, state.embedding)
-    next_obs, reward, _, _ = model.step(obs, act, state)
+    pred = model.predict(obs, act, state["embedding"])
+    next_obs, reward, _, _ = step(model, obs, act, state)
     torch.testing.assert_close(next_obs, obs + pred.loc[:, :OBS] * model.delta_std + model.delta_mean)
     torch.testing.assert_close(reward, pred.loc[:, OBS:] * model.reward_std + model.reward_mean)
 
 
 def test_sampled_step_is_seeded(model):
     obs, act, state = torch.randn(4, OBS), torch.rand(4, ACT), model.initial_state((4,))
-    a = model.step(obs, act, state, sample=True, generator=torch.Generator().manual_seed(3))[0]
-    b = model.step(obs, act, state, sample=True, generator=torch.Generator().manual_seed(3))[0]
-    c = model.step(obs, act, state, sample=True, generator=torch.Generator().manual_seed(4))[0]
-    mean = model.step(obs, act, state)[0]
+    a = step(model, obs, act, state, sample=True, generator=torch.Generator().manual_seed(3))[0]
+    b = step(model, obs, act, state, sample=True, generator=torch.Generator().manual_seed(3))[0]
+    c = step(model, obs, act, state, sample=True, generator=torch.Generator().manual_seed(4))[0]
+    mean = step(model, obs, act, state)[0]
     torch.testing.assert_close(a, b)
     assert not torch.allclose(a, c) and not torch.allclose(a, mean)
 
 
-def test_tensordict_forward_matches_step(model):
-    from tensordict import TensorDict
-
+def test_tensordict_forward_matches_the_parts(model):
     state = model.initial_state((3,))
     td = TensorDict({"observation": torch.randn(3, OBS), "action": torch.rand(3, ACT),
-                     ("pcm", "hidden"): state.hidden, ("pcm", "embedding"): state.embedding}, [3])
+                     ("pcm", "hidden"): state["hidden"], ("pcm", "embedding"): state["embedding"]}, [3])
     out = model(td.clone())
-    next_obs, reward, _, next_state = model.step(td["observation"], td["action"], state)
-    torch.testing.assert_close(out["next", "observation"], next_obs)
-    torch.testing.assert_close(out["next", "reward"], reward)
-    torch.testing.assert_close(out["next", "pcm", "hidden"], next_state.hidden)
+    pred = model.predict(td["observation"], td["action"], state["embedding"])
+    next_state = model.advance(state, td["observation"], td["action"])
+    torch.testing.assert_close(out["next", "observation"],
+                               td["observation"] + pred.loc[:, :OBS] * model.delta_std + model.delta_mean)
+    torch.testing.assert_close(out["next", "reward"], pred.loc[:, OBS:] * model.reward_std + model.reward_mean)
+    torch.testing.assert_close(out["next", "pcm", "hidden"], next_state["hidden"])
 
 
 def test_decoder_is_a_tanh_normal_inside_action_bounds():
     model = PolicyConditionedWorldModel(small_config(action_low=-2.0, action_high=[1.0, 3.0]))
     state = model.initial_state((100,))
-    sample = model.decode(torch.randn(100, OBS), state.embedding).sample()
+    sample = model.decode(torch.randn(100, OBS), state["embedding"]).sample()
     assert sample.shape == (100, ACT)
     assert bool((sample[:, 0] >= -2).all() and (sample[:, 0] <= 1).all())
     assert bool((sample[:, 1] >= -2).all() and (sample[:, 1] <= 3).all())
@@ -141,7 +148,7 @@ def test_pam_has_no_encoder_and_the_same_dynamics_architecture():
             assert pcm_shapes[name][1] - pam_shapes[name][1] == 8
         else:
             assert pcm_shapes[name] == pam_shapes[name], name
-    next_obs, reward, _, state = pam.step(torch.randn(2, OBS), torch.rand(2, ACT), None)
+    next_obs, reward, _, state = step(pam, torch.randn(2, OBS), torch.rand(2, ACT), None)
     assert state is None and next_obs.shape == (2, OBS)
     with pytest.raises(RuntimeError, match="no policy decoder"):
         pam.decode(torch.randn(2, OBS), torch.zeros(2, 8))
@@ -149,14 +156,14 @@ def test_pam_has_no_encoder_and_the_same_dynamics_architecture():
 
 def test_learned_termination_head():
     model = PolicyConditionedWorldModel(small_config(learned_termination=True))
-    _, _, term, _ = model.step(torch.randn(4, OBS), torch.rand(4, ACT), model.initial_state((4,)))
+    _, _, term, _ = step(model, torch.randn(4, OBS), torch.rand(4, ACT), model.initial_state((4,)))
     assert term.shape == (4, 1) and bool(((term >= 0) & (term <= 1)).all())
 
 
 def test_normalisation_buffers_follow_device_and_dtype(model):
     double = model.to(torch.float64)
     assert double.obs_mean.dtype == torch.float64
-    next_obs, *_ = double.step(torch.randn(2, OBS, dtype=torch.float64), torch.rand(2, ACT, dtype=torch.float64),
+    next_obs, *_ = step(double, torch.randn(2, OBS, dtype=torch.float64), torch.rand(2, ACT, dtype=torch.float64),
                                double.initial_state((2,)))
     assert next_obs.dtype == torch.float64
 
@@ -229,11 +236,10 @@ def test_residual_block_and_logvar_clamp():
     assert clamp.penalty().item() == pytest.approx(2 * 0.5 + 2 * 10.0)
 
 
-def test_encoder_state_is_a_named_tuple(model):
+def test_encoder_state_is_a_tensordict_of_the_pcm_entries(model):
     state = model.initial_state((2,))
-    assert isinstance(state, EncoderState)
-    hidden, embedding = state
-    assert hidden is state.hidden and embedding is state.embedding
+    assert isinstance(state, TensorDictBase) and state.batch_size == torch.Size([2])
+    assert set(state.keys()) == {"hidden", "embedding"}
 
 
 def test_env_id_and_initial_observations_travel_with_the_checkpoint(model, tmp_path):

@@ -69,7 +69,7 @@ def cmd_train(args) -> None:
     import torch
 
     from torchrl_pcm.data import TrajectoryDataset
-    from torchrl_pcm.training import Trainer, TrainerConfig, build_model
+    from torchrl_pcm.training import TrainingConfig, WorldModelTrainer, build_model
 
     dataset = TrajectoryDataset.load(args.data)
     logger = None if args.logger == "none" else args.logger
@@ -80,14 +80,14 @@ def cmd_train(args) -> None:
     ).items() if v is not None}
     run_dir = Path(args.run_dir) if args.run_dir else Path(args.out).with_suffix("")
     if args.resume:
-        trainer = Trainer.resume(args.resume, dataset, out_dir=run_dir, logger=logger,
+        trainer = WorldModelTrainer.resume(args.resume, dataset, out_dir=run_dir, logger=logger,
                                  progress=not args.quiet, **overrides)
     else:
-        config = TrainerConfig(logger=logger, progress=not args.quiet, **overrides)
+        config = TrainingConfig(logger=logger, progress=not args.quiet, **overrides)
         torch.manual_seed(config.seed)
         model_overrides = {k: v for k, v in dict(embedding_size=args.embedding_size).items() if v is not None}
         model = build_model(dataset, policy_conditioned=not args.pam, **model_overrides)
-        trainer = Trainer(model, dataset, config, out_dir=run_dir)
+        trainer = WorldModelTrainer(model, dataset, config, out_dir=run_dir)
     model = trainer.fit()
     model.save(args.out)
     kind = "PCM" if model.policy_conditioned else "PAM"
@@ -162,8 +162,9 @@ def cmd_mpc(args) -> None:
             name, path = Path(spec).stem, spec
         models[name] = path
     result = run_mpc_comparison(
-        args.env, models, episodes=args.episodes, steps=args.steps, horizon=args.horizon,
-        candidates=args.candidates, elites=args.elites, iterations=args.iterations,
+        args.env, models, episodes=args.episodes, steps=args.steps,
+        planning_horizon=args.planning_horizon, num_candidates=args.num_candidates,
+        top_k=args.top_k, optim_steps=args.optim_steps,
         particles=args.particles, include_true=not args.no_true, regret=not args.no_regret,
         regret_every=args.regret_every, seed=args.seed, log=None if args.quiet else print,
     )
@@ -290,10 +291,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--env", required=True, help="gymnasium id, e.g. HalfCheetah-v5")
     p.add_argument("--episodes", type=int, default=1, help="episodes per model")
     p.add_argument("--steps", type=int, default=100, help="real steps per episode")
-    p.add_argument("--horizon", type=int, default=30, help="planning horizon (paper: 30)")
-    p.add_argument("--candidates", type=int, default=500, help="CEM candidates (paper: 500)")
-    p.add_argument("--elites", type=int, default=50, help="CEM elites (paper: 50)")
-    p.add_argument("--iterations", type=int, default=25, help="CEM iterations (paper: 25)")
+    # names as in torchrl.modules.CEMPlanner; the old short names stay as aliases
+    p.add_argument("--planning-horizon", "--horizon", type=int, default=30,
+                   help="planning horizon (paper: 30)")
+    p.add_argument("--num-candidates", "--candidates", type=int, default=500,
+                   help="CEM candidates per iteration (paper: 500)")
+    p.add_argument("--top-k", "--elites", type=int, default=50, help="CEM elites (paper: 50)")
+    p.add_argument("--optim-steps", "--iterations", type=int, default=25,
+                   help="CEM iterations (paper: 25)")
     p.add_argument("--particles", type=int, default=1, help="sampled predictions per candidate")
     p.add_argument("--no-true", action="store_true", help="skip planning with the true simulator")
     p.add_argument("--no-regret", action="store_true", help="skip the regret measurement")

@@ -9,15 +9,8 @@ from tensordict import TensorDict, TensorDictBase
 from torch.nn import functional as F
 from torchrl.objectives import LossModule
 
-from torchrl_pcm.world_model import (
-    EMBEDDING_KEY,
-    HIDDEN_KEY,
-    EncoderState,
-    PolicyConditionedWorldModel,
-)
-
-MASK_KEY = ("pcm", "mask")
-VALID_NEXT_KEY = ("pcm", "valid_next")
+from torchrl_pcm.keys import EMBEDDING, HIDDEN, MASK, VALID_NEXT
+from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
 
 class PCMLoss(LossModule):
@@ -35,11 +28,13 @@ class PCMLoss(LossModule):
         dynamics_loss: ``"nll"`` (Gaussian NLL, default) or ``"mse"``.
         termination_weight: weight of the BCE of a learned termination head, when the model has one.
 
-    ``forward(td, state=None)`` takes the encoder state at the chunk's first step (``None``:
-    chunks start their episodes) and returns a TensorDict with ``loss_dynamics``,
-    ``loss_action``, ``loss_logvar_bound`` (and ``loss_termination``), the diagnostics
-    ``dynamics_mse`` and ``action_nll``, and the detached encoder state after the chunk under
-    ``("pcm", "hidden")`` / ``("pcm", "embedding")`` for truncated BPTT.
+    The encoder state at the chunk's first step is read from the input, TorchRL-style:
+    ``("pcm", "hidden")`` ``[B, T, layers, H]`` and ``("pcm", "embedding")`` ``[B, T, E]``, of which
+    step 0 is used (an expanded view costs nothing); without them the chunks start their
+    episodes. The output holds ``loss_dynamics``, ``loss_action``, ``loss_logvar_bound`` (and
+    ``loss_termination``), the diagnostics ``dynamics_mse`` and ``action_nll``, and the detached
+    encoder state after the chunk under ``("pcm", "hidden")`` / ``("pcm", "embedding")``
+    (``[B, ...]``) for truncated BPTT.
 
     Examples:
         >>> from torchrl_pcm.world_model import WorldModelConfig
@@ -60,8 +55,10 @@ class PCMLoss(LossModule):
         next_observation: tuple = ("next", "observation")
         reward: tuple = ("next", "reward")
         terminated: tuple = ("next", "terminated")
-        mask: tuple = MASK_KEY
-        valid_next: tuple = VALID_NEXT_KEY
+        mask: tuple = MASK
+        valid_next: tuple = VALID_NEXT
+        hidden: tuple = HIDDEN
+        embedding: tuple = EMBEDDING
 
     default_keys = _AcceptedKeys
 
@@ -94,7 +91,7 @@ class PCMLoss(LossModule):
     def out_keys(self):
         return ["loss_dynamics", "loss_action", "loss_logvar_bound"]
 
-    def forward(self, tensordict: TensorDictBase, state: EncoderState | None = None) -> TensorDict:
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
         k = self.tensor_keys
         model = self.model
         obs = tensordict.get(k.observation)
@@ -109,6 +106,10 @@ class PCMLoss(LossModule):
         valid_next = tensordict.get(k.valid_next, None)
         dyn_mask = mask if valid_next is None else mask & valid_next.reshape(mask.shape).bool()
 
+        state = None
+        if model.policy_conditioned and k.hidden in tensordict.keys(True):
+            state = TensorDict({"hidden": tensordict.get(k.hidden)[:, 0],
+                                "embedding": tensordict.get(k.embedding)[:, 0]}, batch_size=obs.shape[:1])
         embeddings, last_state = model.sequence(obs, action, state)
         pred = model.predict(obs, action, embeddings)
         target = model.normalize_targets(
@@ -149,8 +150,7 @@ class PCMLoss(LossModule):
             out["loss_termination"] = self.termination_weight * (bce * weight).sum() / n
         result = TensorDict(out, batch_size=[])
         if last_state is not None:
-            result.set(HIDDEN_KEY, last_state.hidden.detach())
-            result.set(EMBEDDING_KEY, last_state.embedding.detach())
+            result.set("pcm", last_state.detach())
         return result
 
 
@@ -159,4 +159,4 @@ def total_loss(losses: TensorDictBase) -> torch.Tensor:
     return sum(v for key, v in losses.items() if isinstance(key, str) and key.startswith("loss_"))
 
 
-__all__ = ["PCMLoss", "total_loss", "MASK_KEY", "VALID_NEXT_KEY"]
+__all__ = ["PCMLoss", "total_loss"]

@@ -16,10 +16,10 @@ import torch
 
 from torchrl_pcm.data import TrajectoryDataset, collect, true_value
 from torchrl_pcm.evaluation import evaluate
-from torchrl_pcm.evaluation.metrics import summarize
+from torchrl_pcm.metrics import summarize
 from torchrl_pcm.policies import make_policy
 from torchrl_pcm.reporting import plot_estimates
-from torchrl_pcm.training import Trainer, TrainerConfig, build_model
+from torchrl_pcm.training import WorldModelTrainer, TrainingConfig, build_model
 
 DEFAULT_BEHAVIOUR = (
     "builtin:hopper_ars_010",
@@ -101,7 +101,7 @@ def run_quickstart(config: QuickstartConfig | None = None) -> dict:
         stage(f"train {kind}")
         torch.manual_seed(c.seed)
         model = build_model(dataset, policy_conditioned=conditioned)
-        trainer = Trainer(model, dataset, TrainerConfig(max_updates=c.max_updates, seed=c.seed,
+        trainer = WorldModelTrainer(model, dataset, TrainingConfig(max_updates=c.max_updates, seed=c.seed,
                                                         progress=c.progress),
                           out_dir=out / kind.lower())
         models[kind] = trainer.fit()

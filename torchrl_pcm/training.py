@@ -9,16 +9,14 @@ import time
 from pathlib import Path
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torchrl.record.loggers import get_logger
 from tqdm.auto import tqdm
 
 from torchrl_pcm.data.collect import env_action_bounds
-from torchrl_pcm.objectives import MASK_KEY, PCMLoss, total_loss
+from torchrl_pcm.keys import MASK
+from torchrl_pcm.objectives import PCMLoss, total_loss
 from torchrl_pcm.world_model import (
-    EMBEDDING_KEY,
-    HIDDEN_KEY,
-    EncoderState,
     PolicyConditionedWorldModel,
     WorldModelConfig,
     atomic_torch_save,
@@ -27,9 +25,11 @@ from torchrl_pcm.world_model import (
 
 TRAINER_FORMAT = "torchrl-pcm/trainer"
 
+__all__ = ["TrainingConfig", "WorldModelTrainer", "build_model", "train"]
+
 
 @dataclasses.dataclass
-class TrainerConfig:
+class TrainingConfig:
     """Optimisation settings. The defaults suit a 2-core CPU: about 10 minutes for 200k transitions.
 
     The paper trains with lr 1e-4 for tens of thousands of epochs; on a CPU that is out of reach,
@@ -74,22 +74,22 @@ class TrainerConfig:
     progress: bool = True
 
     @classmethod
-    def gpu(cls, **overrides) -> TrainerConfig:
+    def gpu(cls, **overrides) -> TrainingConfig:
         """A larger budget for a GPU: the paper's lr and far more updates."""
         return cls(**{"lr": 3e-4, "max_updates": 100_000, "eval_every": 1000, "patience": 20, **overrides})
 
     def __post_init__(self):
         if self.logger not in (None, "csv", "wandb", "tensorboard", "mlflow"):
-            raise ValueError(f"TrainerConfig.logger must be csv, wandb, tensorboard, mlflow or None, "
+            raise ValueError(f"TrainingConfig.logger must be csv, wandb, tensorboard, mlflow or None, "
                              f"got {self.logger!r}")
         for name in ("batch_episodes", "chunk_len", "max_updates", "eval_every", "patience"):
             if getattr(self, name) < 1:
-                raise ValueError(f"TrainerConfig.{name} must be >= 1, got {getattr(self, name)}")
+                raise ValueError(f"TrainingConfig.{name} must be >= 1, got {getattr(self, name)}")
         if not 0.0 < self.holdout_fraction < 1.0:
             raise ValueError(f"holdout_fraction must be in (0, 1), got {self.holdout_fraction}")
 
 
-class Trainer:
+class WorldModelTrainer:
     """Fits a :class:`PolicyConditionedWorldModel` to a trajectory dataset.
 
     Each batch holds ``batch_episodes`` whole episodes, consumed from their first step in chunks of
@@ -100,11 +100,11 @@ class Trainer:
     Args:
         model: the world model to train (its normalisation statistics should come from the data).
         dataset: a :class:`~torchrl_pcm.data.TrajectoryDataset`.
-        config: a :class:`TrainerConfig`.
+        config: a :class:`TrainingConfig`.
         out_dir: where checkpoints (``last.pt``, ``best.pt``) and logs go; ``None`` keeps nothing.
 
     Examples:
-        >>> trainer = Trainer(model, dataset, TrainerConfig(max_updates=100), out_dir="runs/pcm")  # doctest: +SKIP
+        >>> trainer = WorldModelTrainer(model, dataset, TrainingConfig(max_updates=100), out_dir="runs/pcm")  # doctest: +SKIP
         >>> model = trainer.fit()  # doctest: +SKIP
     """
 
@@ -112,10 +112,10 @@ class Trainer:
         self,
         model: PolicyConditionedWorldModel,
         dataset,
-        config: TrainerConfig | None = None,
+        config: TrainingConfig | None = None,
         out_dir: str | os.PathLike | None = None,
     ):
-        self.config = config = config or TrainerConfig()
+        self.config = config = config or TrainingConfig()
         self.model = model
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self.loss = PCMLoss(model, action_weight=config.action_weight, dynamics_loss=config.dynamics_loss)
@@ -125,7 +125,7 @@ class Trainer:
         # padded once, so sampling a batch is a single index operation
         self.train_data = train_set.episodes(range(train_set.num_episodes)).to(device)
         self.holdout_data = holdout_set.episodes(range(holdout_set.num_episodes)).to(device)
-        self.train_lengths = self.train_data.get(MASK_KEY).sum(-1)
+        self.train_lengths = self.train_data.get(MASK).sum(-1)
         self.data_fingerprint = [int(dataset.num_episodes), int(self.train_lengths.sum())]
         self.generator = torch.Generator().manual_seed(config.seed)
         self.updates = 0
@@ -136,7 +136,7 @@ class Trainer:
         self._batch: TensorDictBase | None = None
         self._batch_indices: torch.Tensor | None = None
         self._t0 = 0
-        self._state: EncoderState | None = None
+        self._state: TensorDictBase | None = None  # encoder state carried across chunks
         self.logger = None
         # time accounting, for the training benchmark: optimizer work vs holdout evaluation
         self.time_in_model = 0.0
@@ -191,13 +191,17 @@ class Trainer:
             self._batch = self.train_data[self._batch_indices][:, :longest]
             self._t0, self._state = 0, None
         chunk = self._batch[:, self._t0:self._t0 + c.chunk_len]
+        if self._state is not None:  # the loss reads the carried state at step 0 (a free view)
+            chunk = chunk.clone(recurse=False)
+            chunk.set("pcm", chunk.get("pcm").clone(recurse=False).update(
+                self._state.unsqueeze(1).expand(*chunk.shape)))
         return chunk
 
     def _update(self) -> TensorDictBase:
         self.model.train()
         chunk = self._next_chunk()
         t = time.perf_counter()
-        losses = self.loss(chunk, self._state)
+        losses = self.loss(chunk)
         loss = total_loss(losses)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -205,9 +209,9 @@ class Trainer:
             torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.config.grad_clip)
         self.optimizer.step()
         self.time_in_model += time.perf_counter() - t
-        self.transitions_seen += int(chunk.get(MASK_KEY).sum())
+        self.transitions_seen += int(chunk.get(MASK).sum())
         if self.model.policy_conditioned:
-            self._state = EncoderState(losses.get(HIDDEN_KEY), losses.get(EMBEDDING_KEY))
+            self._state = losses.get("pcm")
         self._t0 += self.config.chunk_len
         if self._t0 >= self._batch.shape[1]:
             self._batch = None
@@ -223,7 +227,7 @@ class Trainer:
         for i in range(0, self.holdout_data.shape[0], batch_size):
             batch = self.holdout_data[i:i + batch_size]
             out = self.loss(batch)
-            n = float(batch.get(MASK_KEY).sum())
+            n = float(batch.get(MASK).sum())
             err += float(out["dynamics_mse"]) * n
             count += n
         self.model.train(was_training)
@@ -285,8 +289,7 @@ class Trainer:
             "sampler_rng": self.generator.get_state(),
             "batch_indices": self._batch_indices if self._batch is not None else None,
             "t0": self._t0,
-            "encoder_state": None if state is None else {"hidden": state.hidden.cpu(),
-                                                         "embedding": state.embedding.cpu()},
+            "encoder_state": None if state is None else state.cpu().to_dict(),
             "data_fingerprint": self.data_fingerprint,
         }
 
@@ -299,7 +302,7 @@ class Trainer:
         return atomic_torch_save(self.state_dict(), path)
 
     @classmethod
-    def resume(cls, path: str | os.PathLike, dataset, out_dir=None, **config_overrides) -> Trainer:
+    def resume(cls, path: str | os.PathLike, dataset, out_dir=None, **config_overrides) -> WorldModelTrainer:
         """Rebuild a trainer from :meth:`save_checkpoint` and continue where it stopped.
 
         ``config_overrides`` may raise ``max_updates`` or change logging; the data must be the
@@ -309,7 +312,7 @@ class Trainer:
         if payload.get("format") != TRAINER_FORMAT:
             raise ValueError(f"{path} is not a torchrl-pcm trainer checkpoint (format {payload.get('format')!r})")
         model = PolicyConditionedWorldModel.from_checkpoint_dict(payload["model"], source=str(path))
-        config = TrainerConfig(**{**payload["trainer_config"], **config_overrides})
+        config = TrainingConfig(**{**payload["trainer_config"], **config_overrides})
         trainer = cls(model, dataset, config, out_dir=out_dir if out_dir is not None else Path(path).parent)
         if trainer.data_fingerprint != payload["data_fingerprint"]:
             raise ValueError(
@@ -331,14 +334,14 @@ class Trainer:
             trainer._batch = trainer.train_data[idx][:, :longest]
             trainer._t0 = payload["t0"]
             enc = payload["encoder_state"]
-            trainer._state = None if enc is None else EncoderState(enc["hidden"], enc["embedding"])
+            trainer._state = None if enc is None else TensorDict(enc, batch_size=[len(idx)])
         return trainer
 
 
 def train(
     dataset,
     policy_conditioned: bool = True,
-    config: TrainerConfig | None = None,
+    config: TrainingConfig | None = None,
     out_dir: str | os.PathLike | None = None,
     **model_overrides,
 ) -> PolicyConditionedWorldModel:
@@ -347,18 +350,18 @@ def train(
     Args:
         dataset: a :class:`~torchrl_pcm.data.TrajectoryDataset`.
         policy_conditioned: ``False`` trains PAM instead of PCM.
-        config: a :class:`TrainerConfig` (defaults suit 2 CPU cores).
+        config: a :class:`TrainingConfig` (defaults suit 2 CPU cores).
         out_dir: checkpoints and logs go here when given.
         **model_overrides: fields of :class:`~torchrl_pcm.WorldModelConfig` (e.g. ``embedding_size``).
 
     Examples:
-        >>> model = train(dataset, config=TrainerConfig(max_updates=500))  # doctest: +SKIP
+        >>> model = train(dataset, config=TrainingConfig(max_updates=500))  # doctest: +SKIP
         >>> model.save("pcm.pt")  # doctest: +SKIP
     """
-    config = config or TrainerConfig()
+    config = config or TrainingConfig()
     torch.manual_seed(config.seed)
     model = build_model(dataset, policy_conditioned=policy_conditioned, **model_overrides)
-    return Trainer(model, dataset, config, out_dir=out_dir).fit()
+    return WorldModelTrainer(model, dataset, config, out_dir=out_dir).fit()
 
 
 def build_model(dataset, policy_conditioned: bool = True, **overrides) -> PolicyConditionedWorldModel:
@@ -385,3 +388,18 @@ def action_bounds(dataset) -> tuple[list[float], list[float]]:
     if bool((low >= -1).all() and (high <= 1).all()):
         return [-1.0] * dataset.act_dim, [1.0] * dataset.act_dim
     return low.tolist(), high.tolist()
+
+
+_DEPRECATED = {"Trainer": "WorldModelTrainer", "TrainerConfig": "TrainingConfig"}
+
+
+def __getattr__(name):
+    # old names (they shadowed torchrl.trainers.Trainer) stay importable for one release
+    if name in _DEPRECATED:
+        import warnings
+
+        new = _DEPRECATED[name]
+        warnings.warn(f"torchrl_pcm.training.{name} is deprecated; use {new}", DeprecationWarning,
+                      stacklevel=2)
+        return globals()[new]
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

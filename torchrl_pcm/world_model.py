@@ -17,19 +17,18 @@ from pathlib import Path
 from typing import NamedTuple
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 from torch.nn import functional as F
 from torchrl.modules import TanhNormal
 
+from torchrl_pcm.keys import EMBEDDING, HIDDEN, TERMINATION_PROB
 from torchrl_pcm.nn import ResidualMLP, SoftClampedLogVar
 
 CHECKPOINT_FORMAT = "torchrl-pcm/world-model"
 CHECKPOINT_VERSION = 1
 
-HIDDEN_KEY = ("pcm", "hidden")
-EMBEDDING_KEY = ("pcm", "embedding")
 
 
 @dataclasses.dataclass
@@ -74,13 +73,6 @@ class WorldModelConfig:
             raise ValueError(f"WorldModelConfig.dropout must be in [0, 1), got {self.dropout}")
 
 
-class EncoderState(NamedTuple):
-    """The policy encoder's recurrent state: GRU hidden ``[*B, layers, H]`` and z ``[*B, E]``."""
-
-    hidden: torch.Tensor
-    embedding: torch.Tensor
-
-
 class DynamicsPrediction(NamedTuple):
     """Gaussian over normalised ``[delta observation, reward]``, plus a termination logit."""
 
@@ -90,7 +82,11 @@ class DynamicsPrediction(NamedTuple):
 
 
 class PolicyEncoder(nn.Module):
-    """GRU over ``(normalised s_{t-1}, a_{t-1})`` with a residual connection and LayerNorm."""
+    """GRU over ``(normalised s_{t-1}, a_{t-1})`` with a residual connection and LayerNorm.
+
+    Hidden states are ``[N, layers, H]`` (TorchRL's layout); the transpose to ``nn.GRU``'s
+    ``[layers, N, H]`` happens here and nowhere else.
+    """
 
     def __init__(self, in_dim: int, hidden_size: int, num_layers: int, embedding_size: int):
         super().__init__()
@@ -100,10 +96,10 @@ class PolicyEncoder(nn.Module):
         self.output_layer = nn.Linear(hidden_size, embedding_size)
 
     def forward(self, inputs: torch.Tensor, hidden: torch.Tensor):
-        """inputs ``[N, T, in_dim]``, hidden ``[layers, N, H]`` -> z ``[N, T, E]``, last hidden."""
+        """inputs ``[N, T, in_dim]``, hidden ``[N, layers, H]`` -> z ``[N, T, E]``, last hidden ``[N, layers, H]``."""
         e = F.silu(self.input_layer(inputs))
-        g, last = self.gru(e, hidden)
-        return self.output_layer(self.norm(e + g)), last
+        g, last = self.gru(e, hidden.transpose(0, 1).contiguous())
+        return self.output_layer(self.norm(e + g)), last.transpose(0, 1)
 
 
 class PolicyConditionedWorldModel(TensorDictModuleBase):
@@ -113,17 +109,17 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
     Gaussian over the normalised ``[delta observation, reward]``. With
     ``config.policy_conditioned=False`` it is PAM: no encoder, no decoder, and ``state`` is ``None``.
 
-    Called on a TensorDict it runs one step (mean prediction): reads ``"observation"``,
-    ``"action"`` and, for PCM, ``("pcm", "hidden")`` / ``("pcm", "embedding")``; writes
-    ``("next", "observation")``, ``("next", "reward")`` and the advanced encoder state under
-    ``"next"``.
+    The encoder state is a TensorDict (``"hidden"`` ``[*B, layers, H]``, ``"embedding"``
+    ``[*B, E]``), stored in rollouts and training batches under ``"pcm"``. Calling the model on a
+    TensorDict (:meth:`forward`) predicts one step; imagined rollouts go through
+    :class:`torchrl_pcm.envs.PCMEnv`, whose one step adds clamping, termination and truncation.
 
     Examples:
         >>> model = PolicyConditionedWorldModel(WorldModelConfig(obs_dim=3, act_dim=2))
         >>> state = model.initial_state((4,))
-        >>> next_obs, reward, _, state = model.step(torch.zeros(4, 3), torch.zeros(4, 2), state)
-        >>> next_obs.shape, reward.shape, state.hidden.shape
-        (torch.Size([4, 3]), torch.Size([4, 1]), torch.Size([4, 3, 128]))
+        >>> state = model.advance(state, torch.zeros(4, 3), torch.zeros(4, 2))
+        >>> state["hidden"].shape, state["embedding"].shape
+        (torch.Size([4, 3, 128]), torch.Size([4, 128]))
     """
 
     def __init__(self, config: WorldModelConfig, stats: Mapping | object | None = None):
@@ -166,11 +162,10 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
         # which task it models (termination rule, policy specs) and where its episodes start.
         self.env_id: str | None = None
         self.initial_observations: torch.Tensor | None = None
-        keys = ["observation", "action"] + ([HIDDEN_KEY, EMBEDDING_KEY] if self.policy_conditioned else [])
-        self.in_keys = keys
+        self.in_keys = ["observation", "action"] + ([HIDDEN, EMBEDDING] if self.policy_conditioned else [])
         self.out_keys = [("next", "observation"), ("next", "reward")] + (
-            [("next", *HIDDEN_KEY), ("next", *EMBEDDING_KEY)] if self.policy_conditioned else []
-        ) + ([("next", "terminated")] if c.learned_termination else [])
+            [("next", *HIDDEN), ("next", *EMBEDDING)] if self.policy_conditioned else []
+        ) + ([("next", *TERMINATION_PROB)] if c.learned_termination else [])
 
     # ------------------------------------------------------------------ normalisation
     def set_normalization(self, stats: Mapping | object) -> None:
@@ -211,39 +206,45 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
         return torch.cat([delta, (reward - self.reward_mean) / self.reward_std], dim=-1)
 
     # ------------------------------------------------------------------ encoder
-    def initial_state(self, batch_shape: Sequence[int] | torch.Size = ()) -> EncoderState | None:
-        """Encoder state at an episode start (``None`` for PAM)."""
+    def initial_state(self, batch_shape: Sequence[int] | torch.Size = ()) -> TensorDict | None:
+        """Encoder state at an episode start: a TensorDict with ``"hidden"`` ``[*B, layers, H]``
+        and ``"embedding"`` ``[*B, E]`` (the entries stored under ``"pcm"``); ``None`` for PAM."""
         if not self.policy_conditioned:
             return None
         batch_shape = torch.Size(batch_shape)
         c = self.config
         ref = self.action_low
         inputs = torch.zeros(1, 1, c.obs_dim + c.act_dim, device=ref.device, dtype=ref.dtype)
-        hidden = torch.zeros(c.encoder_layers, 1, c.encoder_hidden_size, device=ref.device, dtype=ref.dtype)
+        hidden = torch.zeros(1, c.encoder_layers, c.encoder_hidden_size, device=ref.device, dtype=ref.dtype)
         z, last = self.encoder(inputs, hidden)
-        hidden = last.transpose(0, 1).reshape(c.encoder_layers, c.encoder_hidden_size)
-        return EncoderState(
-            hidden.expand(*batch_shape, *hidden.shape).clone(),
-            z.reshape(-1).expand(*batch_shape, c.embedding_size).clone(),
+        return TensorDict(
+            {"hidden": last[0].expand(*batch_shape, *last.shape[1:]).clone(),
+             "embedding": z.reshape(-1).expand(*batch_shape, c.embedding_size).clone()},
+            batch_size=batch_shape, device=ref.device,
         )
 
     def encoder_inputs(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         return torch.cat([self.normalize_obs(obs), action], dim=-1)
 
-    def advance(self, state: EncoderState | None, obs: torch.Tensor, action: torch.Tensor):
-        """Advance the encoder state by one real or imagined ``(s_t, a_t)``; any batch dims."""
+    def advance(self, state: TensorDictBase | None, obs: torch.Tensor, action: torch.Tensor):
+        """The encoder state after one real or imagined ``(s_t, a_t)``, for any batch dims.
+
+        Args:
+            state: a TensorDict with ``"hidden"`` and ``"embedding"`` (``None`` for PAM).
+            obs, action: ``[*B, obs_dim]`` and ``[*B, act_dim]``.
+        """
         if state is None:
             return None
         batch = obs.shape[:-1]
+        hidden = state.get("hidden")
         inputs = self.encoder_inputs(obs, action).reshape(-1, 1, self.obs_dim + self.act_dim)
-        hidden = state.hidden.reshape(-1, *state.hidden.shape[-2:]).transpose(0, 1).contiguous()
-        z, last = self.encoder(inputs, hidden)
-        return EncoderState(
-            last.transpose(0, 1).reshape(*batch, *state.hidden.shape[-2:]),
-            z.reshape(*batch, -1),
+        z, last = self.encoder(inputs, hidden.reshape(-1, *hidden.shape[-2:]))
+        return TensorDict(
+            {"hidden": last.reshape(*batch, *hidden.shape[-2:]), "embedding": z.reshape(*batch, -1)},
+            batch_size=batch, device=obs.device,
         )
 
-    def sequence(self, obs: torch.Tensor, action: torch.Tensor, state: EncoderState | None = None):
+    def sequence(self, obs: torch.Tensor, action: torch.Tensor, state: TensorDictBase | None = None):
         """Embeddings for a chunk ``[B, T]`` and the state after it (truncated BPTT / training).
 
         Args:
@@ -257,11 +258,11 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
         if not self.policy_conditioned:
             return None, None
         B = obs.shape[0]
-        state = self.initial_state((B,)) if state is None else EncoderState(*state)
-        hidden = state.hidden.transpose(0, 1).contiguous()
-        z, last = self.encoder(self.encoder_inputs(obs, action), hidden)
-        embeddings = torch.cat([state.embedding.unsqueeze(1), z[:, :-1]], dim=1)
-        return embeddings, EncoderState(last.transpose(0, 1), z[:, -1])
+        state = self.initial_state((B,)) if state is None else state
+        z, last = self.encoder(self.encoder_inputs(obs, action), state.get("hidden"))
+        embeddings = torch.cat([state.get("embedding").unsqueeze(1), z[:, :-1]], dim=1)
+        return embeddings, TensorDict({"hidden": last, "embedding": z[:, -1]}, batch_size=[B],
+                                      device=obs.device)
 
     # ------------------------------------------------------------------ dynamics / decoder
     def predict(self, obs: torch.Tensor, action: torch.Tensor, embedding: torch.Tensor | None):
@@ -279,43 +280,43 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
         scale = F.softplus(raw_scale) + 1e-4
         return TanhNormal(loc, scale, low=self.action_low, high=self.action_high)
 
-    def step(
+    def forward(
         self,
-        obs: torch.Tensor,
-        action: torch.Tensor,
-        state: EncoderState | None,
+        tensordict: TensorDictBase,
         sample: bool = False,
         generator: torch.Generator | None = None,
-    ):
-        """One imagined step for any leading batch dims.
+    ) -> TensorDictBase:
+        """The model's raw one-step prediction, for any batch dims.
 
-        Returns:
-            ``(next_obs, reward [..., 1], termination_probability or None, next_state)``.
+        Reads ``"observation"``, ``"action"`` and (PCM) ``("pcm", "hidden")`` /
+        ``("pcm", "embedding")``; writes ``("next", "observation")``, ``("next", "reward")``, the
+        advanced encoder state under ``("next", "pcm")`` and, with a termination head,
+        ``("next", "pcm", "termination_prob")``. Predictions are the Gaussian's mean, or a draw
+        from it with ``sample=True``. Nothing is clamped or checked here: the one imagined step
+        with those rules is :class:`torchrl_pcm.envs.ImaginedStep`, which calls this.
+
+        Examples:
+            >>> model = PolicyConditionedWorldModel(WorldModelConfig(obs_dim=3, act_dim=2))
+            >>> td = TensorDict({"observation": torch.zeros(4, 3), "action": torch.zeros(4, 2),
+            ...                  "pcm": model.initial_state((4,))}, batch_size=[4])
+            >>> out = model(td)
+            >>> out["next", "observation"].shape, out["next", "pcm", "hidden"].shape
+            (torch.Size([4, 3]), torch.Size([4, 3, 128]))
         """
-        pred = self.predict(obs, action, None if state is None else state.embedding)
+        obs, action = tensordict.get("observation"), tensordict.get("action")
+        state = tensordict.get("pcm").select("hidden", "embedding") if self.policy_conditioned else None
+        pred = self.predict(obs, action, None if state is None else state.get("embedding"))
         loc = pred.loc
         if sample:
             noise = torch.randn(loc.shape, generator=generator, device=loc.device, dtype=loc.dtype)
             loc = loc + noise * (0.5 * pred.logvar).exp()
-        next_obs = obs + loc[..., : self.obs_dim] * self.delta_std + self.delta_mean
-        reward = loc[..., self.obs_dim:] * self.reward_std + self.reward_mean
-        term = None if pred.termination_logit is None else torch.sigmoid(pred.termination_logit)
-        return next_obs, reward, term, self.advance(state, obs, action)
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        state = None
-        if self.policy_conditioned:
-            state = EncoderState(tensordict.get(HIDDEN_KEY), tensordict.get(EMBEDDING_KEY))
-        next_obs, reward, term, next_state = self.step(
-            tensordict.get("observation"), tensordict.get("action"), state
-        )
-        tensordict.set(("next", "observation"), next_obs)
-        tensordict.set(("next", "reward"), reward)
-        if next_state is not None:
-            tensordict.set(("next", *HIDDEN_KEY), next_state.hidden)
-            tensordict.set(("next", *EMBEDDING_KEY), next_state.embedding)
-        if term is not None:
-            tensordict.set(("next", "terminated"), term > 0.5)
+        tensordict.set(("next", "observation"),
+                       obs + loc[..., : self.obs_dim] * self.delta_std + self.delta_mean)
+        tensordict.set(("next", "reward"), loc[..., self.obs_dim:] * self.reward_std + self.reward_mean)
+        if state is not None:
+            tensordict.set(("next", "pcm"), self.advance(state, obs, action))
+        if pred.termination_logit is not None:
+            tensordict.set(("next", *TERMINATION_PROB), torch.sigmoid(pred.termination_logit))
         return tensordict
 
     # ------------------------------------------------------------------ persistence

@@ -24,13 +24,12 @@ from torchrl.modules import (
 )
 from torchrl.objectives.value import TDLambdaEstimator
 
-from torchrl_pcm.envs import NONFINITE_KEY, STEP_COUNT_KEY, PCMEnv
-from torchrl_pcm.world_model import (
-    EMBEDDING_KEY,
-    HIDDEN_KEY,
-    PolicyConditionedWorldModel,
-    WorldModelConfig,
-)
+from torchrl_pcm.envs import PCMEnv
+from torchrl_pcm.keys import EMBEDDING as EMBEDDING_KEY
+from torchrl_pcm.keys import HIDDEN as HIDDEN_KEY
+from torchrl_pcm.keys import NONFINITE as NONFINITE_KEY
+from torchrl_pcm.keys import STEP_COUNT
+from torchrl_pcm.world_model import PolicyConditionedWorldModel, WorldModelConfig
 
 OBS, ACT = 11, 3
 
@@ -76,7 +75,7 @@ def test_check_env_specs_and_keys(policy_conditioned):
     td = env.reset(batch_size=5)
     assert td["observation"].shape == (5, OBS)
     assert (HIDDEN_KEY in td.keys(True)) == policy_conditioned
-    assert td[STEP_COUNT_KEY].dtype == torch.int64
+    assert td[STEP_COUNT].dtype == torch.int64
     assert env.action_spec.space.low.tolist() == [-1.0] * ACT
 
 
@@ -93,7 +92,7 @@ def test_reset_samples_pool_rows_and_set_state(env):
     given = env.reset(TensorDict(observation=obs.clone(), batch_size=[2]), set_state=True)
     assert torch.equal(given["observation"], obs)
     init = env.model.initial_state((2,))
-    assert torch.allclose(given[HIDDEN_KEY], init.hidden)
+    assert torch.allclose(given[HIDDEN_KEY], init["hidden"])
     assert torch.equal(env.initial_tensordict(observations=obs)["observation"], obs)
     with pytest.raises(ValueError, match="expected"):
         env.reset(TensorDict(observation=torch.zeros(2, 5), batch_size=[2]), set_state=True)
@@ -123,9 +122,9 @@ def test_hidden_state_advances_and_resets():
     assert torch.allclose(traj[EMBEDDING_KEY][:, :5], emb, atol=1e-5)
     # episode start after truncation at step 5: state back to the initial one, counter reset
     init = model.initial_state((3,))
-    assert torch.allclose(hidden[:, 5], init.hidden, atol=1e-6)
+    assert torch.allclose(hidden[:, 5], init["hidden"], atol=1e-6)
     assert traj["next", "truncated"][:, 4].all() and not traj["next", "done"][:, :4].any()
-    assert traj[STEP_COUNT_KEY][:, 5].eq(0).all()
+    assert traj[STEP_COUNT][:, 5].eq(0).all()
 
 
 def test_pam_has_no_hidden_state():
@@ -183,7 +182,7 @@ def test_recurrent_policy_with_primer_and_init_tracker():
     assert (traj["rh"][:, 4] == 0).all()  # the primer resets the policy state too
     # the lean path drives the same recurrent policy identically, without any transform
     free = PCMEnv(tiny_model(), hopper_starts(), termination="none", max_steps=4)
-    free.world_model.load_state_dict(base.world_model.state_dict())
+    free.model.load_state_dict(base.model.state_dict())
     lean = free.lean_rollout(policy, 4, start.select("observation", "pcm").clone())
     assert torch.allclose(lean["action"], traj["action"][:, :4], atol=1e-6)
 
@@ -200,20 +199,21 @@ def test_collector_into_replay_buffer():
     data = rb[:]
     assert torch.isfinite(data["next", "observation"]).all()
     assert data["next", "truncated"].sum() == 4  # 30 frames, episodes of 7 steps
-    assert (data["next", STEP_COUNT_KEY] <= 7).all()
+    assert (data["next", STEP_COUNT] <= 7).all()
     sample = rb.sample(8)
     assert sample["next", HIDDEN_KEY].shape == (8, 2, 16)
 
 
 def _action_reward(model, monkeypatch, fn):
     """Replace the model's reward by ``fn(action)`` (known optimum for planners/ranking)."""
-    original = model.step
+    original = model.forward
 
-    def step(obs, action, state, sample=False, generator=None):
-        next_obs, reward, term, next_state = original(obs, action, state, sample, generator)
-        return next_obs, fn(action), term, next_state
+    def forward(td, *args, **kwargs):
+        out = original(td, *args, **kwargs)
+        out["next", "reward"] = fn(td["action"])
+        return out
 
-    monkeypatch.setattr(model, "step", step)
+    monkeypatch.setattr(model, "forward", forward)
 
 
 def test_cem_and_mppi_plan_on_pcm_env(monkeypatch):
@@ -279,20 +279,18 @@ def test_termination_modes_errors_and_model_head():
 
 def test_nonfinite_prediction_terminates_and_is_not_propagated(monkeypatch):
     model = tiny_model()
-    original = model.step
+    original = model.forward
     calls = {"n": 0}
 
-    def step(obs, action, state, sample=False, generator=None):
-        next_obs, reward, term, next_state = original(obs, action, state, sample, generator)
+    def forward(td, *args, **kwargs):
+        out = original(td, *args, **kwargs)
         calls["n"] += 1
         if calls["n"] == 3:  # third step: row 1 gets NaN, row 2 gets inf reward
-            next_obs = next_obs.clone()
-            next_obs[1, 4] = float("nan")
-            reward = reward.clone()
-            reward[2] = float("inf")
-        return next_obs, reward, term, next_state
+            out["next", "observation"][1, 4] = float("nan")
+            out["next", "reward"][2] = float("inf")
+        return out
 
-    monkeypatch.setattr(model, "step", step)
+    monkeypatch.setattr(model, "forward", forward)
     env = PCMEnv(model, hopper_starts(), termination="none", max_steps=100)
     traj = env.lean_rollout(linear_policy(), 6, batch_size=4)
     flag = traj[("next", *NONFINITE_KEY)].squeeze(-1)
@@ -349,7 +347,7 @@ def test_lean_path_matches_env_rollout(sample):
     assert lengths.max() > lengths.min() > 1, lengths  # some rows end early, some late
     for key in ("observation", "action", ("next", "observation"), ("next", "reward"),
                 ("next", "done"), ("next", "terminated"), ("next", "truncated"),
-                ("next", *STEP_COUNT_KEY)):
+                ("next", STEP_COUNT)):
         a, b = ref[key][first], lean[key][first]
         assert torch.allclose(a.float(), b.float(), atol=1e-6), key
     # after the first done lean rows are absorbing: zero reward, done stays set

@@ -1,4 +1,4 @@
-"""Tests for torchrl_pcm.evaluation.metrics: hand-computed cases, scipy/numpy cross-checks."""
+"""Tests for torchrl_pcm.metrics: hand-computed cases, scipy/numpy cross-checks."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 import torch
 from scipy import stats
 
-from torchrl_pcm.evaluation.metrics import (
+from torchrl_pcm.metrics import (
     DegenerateMetricError,
     absolute_error,
     bootstrap_metric,
@@ -332,7 +332,7 @@ def test_summarize_constant_estimates_gives_nan_correlations():
 def test_bootstrap_normalises_by_the_full_true_range():
     import numpy as np
 
-    from torchrl_pcm.evaluation.metrics import absolute_error, bootstrap_metric
+    from torchrl_pcm.metrics import absolute_error, bootstrap_metric
 
     true = np.array([0.0, 1.0, 1.01, 10.0])
     est = np.array([1.0, 2.0, 0.0, 9.0])

@@ -115,15 +115,16 @@ def test_seeded_reproducibility_and_policy_batching():
 
 def test_nonfinite_rollouts_counted(monkeypatch):
     model = known_model(1.0)
-    original = model.step
+    original = model.forward
 
-    def step(obs, action, state, sample=False, generator=None):
-        next_obs, reward, term, next_state = original(obs, action, state, sample, generator)
-        next_obs = next_obs.clone()
-        next_obs[obs[..., 0] > 2.0] = float("nan")  # rows starting high blow up
-        return next_obs, reward, term, next_state
+    def forward(td, *args, **kwargs):
+        out = original(td, *args, **kwargs)
+        next_obs = out["next", "observation"].clone()
+        next_obs[td["observation"][..., 0] > 2.0] = float("nan")  # rows starting high blow up
+        out["next", "observation"] = next_obs
+        return out
 
-    monkeypatch.setattr(model, "step", step)
+    monkeypatch.setattr(model, "forward", forward)
     pool = torch.cat([starts(2, 1.0), starts(2, 3.0)])
     est = evaluate(model, {"p": constant_policy(0.0)}, num_rollouts=4, horizon=10, gamma=1.0,
                    initial_observations=pool, termination="none", progress=False)["p"]

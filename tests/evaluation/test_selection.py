@@ -15,13 +15,14 @@ from torchrl_pcm.evaluation import SelectionResult, ValueEstimate, select
 def action_reward_model(monkeypatch):
     """Reward = sum of the action: a constant policy a gets sum_t gamma^t * 3a."""
     model = known_model(0.0)
-    original = model.step
+    original = model.forward
 
-    def step(obs, action, state, sample=False, generator=None):
-        next_obs, _, term, next_state = original(obs, action, state, sample, generator)
-        return next_obs, action.sum(-1, keepdim=True), term, next_state
+    def forward(td, *args, **kwargs):
+        out = original(td, *args, **kwargs)
+        out["next", "reward"] = td["action"].sum(-1, keepdim=True)
+        return out
 
-    monkeypatch.setattr(model, "step", step)
+    monkeypatch.setattr(model, "forward", forward)
     return model
 
 

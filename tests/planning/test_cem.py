@@ -10,7 +10,8 @@ from scipy import stats
 from tensordict import TensorDict
 
 from tests.planning._toy import TargetSequence
-from torchrl_pcm.planning import PLAN_KEY, CEMController, cem_update, truncated_normal
+from torchrl_pcm.keys import PLAN as PLAN_KEY
+from torchrl_pcm.planning import CEMController, cem_update, truncated_normal
 
 
 def test_truncated_normal_matches_scipy_per_dimension():
@@ -51,7 +52,7 @@ def test_cem_update_smoothing():
 
 
 def _ctrl(dyn, **kw):
-    settings = dict(horizon=4, num_candidates=200, num_elites=20, iterations=8, seed=0)
+    settings = dict(planning_horizon=4, num_candidates=200, top_k=20, optim_steps=8, seed=0)
     settings.update(kw)
     return CEMController(dyn, **settings)
 
@@ -83,7 +84,7 @@ def test_actions_respect_per_dimension_bounds():
     low, high = torch.tensor([-1.0, 0.0, 2.0]), torch.tensor([1.0, 0.5, 3.0])
     target = torch.tensor([[5.0, -5.0, 10.0]]).expand(10, 3)
     dyn = TargetSequence(target, low, high)
-    ctrl = _ctrl(dyn, write_plan=True, iterations=25)
+    ctrl = _ctrl(dyn, write_plan=True, optim_steps=25)
     for t in range(3):
         td = ctrl(_obs(t))
         a = td["action"]
@@ -99,20 +100,20 @@ def test_bounds_default_from_dynamics_and_override():
     ctrl = _ctrl(dyn, action_low=[0.5, 0.5], action_high=[1.0, 1.0])
     a = ctrl(_obs(0))["action"]
     assert bool((a >= 0.5).all() and (a <= 1.0).all())
-    with pytest.raises(ValueError, match="num_elites"):
-        _ctrl(dyn, num_elites=500)
+    with pytest.raises(ValueError, match="top_k"):
+        _ctrl(dyn, top_k=500)
 
 
 def test_warm_start_shifts_previous_plan():
     target = torch.linspace(-0.9, 0.9, 12)[:, None]
     dyn = TargetSequence(target, -1.0, 1.0)
-    ctrl = _ctrl(dyn, write_plan=True, iterations=3)
+    ctrl = _ctrl(dyn, write_plan=True, optim_steps=3)
     prev = ctrl(_obs(0))[PLAN_KEY]
     td = ctrl(_obs(1))
     init = td[("pcm", "plan_init")]
     assert torch.equal(init[:-1], prev[1:])
     assert torch.equal(init[-1], torch.zeros(1))  # middle of the bounds
-    cold = _ctrl(dyn, write_plan=True, iterations=3, warm_start=False)
+    cold = _ctrl(dyn, write_plan=True, optim_steps=3, warm_start=False)
     cold(_obs(0))
     assert torch.equal(cold(_obs(1))[("pcm", "plan_init")], torch.zeros(4, 1))
 
@@ -122,8 +123,8 @@ def test_warm_start_improves_tracking_with_few_iterations():
     target = torch.rand(30, 2, generator=g) * 1.6 - 0.8
 
     def tracking_error(warm):
-        ctrl = _ctrl(TargetSequence(target, -1.0, 1.0), iterations=1, num_candidates=64,
-                     num_elites=8, warm_start=warm, init_std=0.3)
+        ctrl = _ctrl(TargetSequence(target, -1.0, 1.0), optim_steps=1, num_candidates=64,
+                     top_k=8, warm_start=warm, init_std=0.3)
         return sum((ctrl(_obs(t))["action"] - target[t]).abs().sum().item() for t in range(20))
 
     warm, cold = tracking_error(True), tracking_error(False)
@@ -132,10 +133,10 @@ def test_warm_start_improves_tracking_with_few_iterations():
 
 def test_seeded_generator_reproducible_and_independent_of_global_rng():
     dyn = TargetSequence(torch.rand(6, 2), -1.0, 1.0)
-    a = _ctrl(dyn, iterations=2, seed=5)(_obs(0))["action"]
+    a = _ctrl(dyn, optim_steps=2, seed=5)(_obs(0))["action"]
     torch.manual_seed(123)
-    b = _ctrl(dyn, iterations=2, seed=5)(_obs(0))["action"]
-    c = _ctrl(dyn, iterations=2, seed=6)(_obs(0))["action"]
+    b = _ctrl(dyn, optim_steps=2, seed=5)(_obs(0))["action"]
+    c = _ctrl(dyn, optim_steps=2, seed=6)(_obs(0))["action"]
     assert torch.equal(a, b) and not torch.equal(a, c)
 
 
@@ -150,7 +151,7 @@ def test_particles_average_repeated_candidates():
 
     dyn = Noisy(torch.zeros(6, 1), -1.0, 1.0)
     dyn.shapes = []
-    _ctrl(dyn, num_candidates=10, num_elites=2, iterations=1, num_particles=3)(_obs(0))
+    _ctrl(dyn, num_candidates=10, top_k=2, optim_steps=1, num_particles=3)(_obs(0))
     assert dyn.shapes == [(1, 30, 4, 1)]
 
 

@@ -35,8 +35,8 @@ def test_rollout_on_real_env_with_tiny_pcm_and_init_tracker():
     model = tiny_pcm()
     env = make_env(ENV, seed=0)
     env.append_transform(InitTracker())
-    ctrl = CEMController(WorldModelDynamics(model, env_id=ENV), horizon=3, num_candidates=16,
-                         num_elites=4, iterations=2)
+    ctrl = CEMController(WorldModelDynamics(model, env_id=ENV), planning_horizon=3, num_candidates=16,
+                         top_k=4, optim_steps=2)
     td = env.rollout(4, ctrl)
     assert td["action"].shape == (4, 6)
     assert bool((td["action"].abs() <= 1).all())
@@ -45,7 +45,7 @@ def test_rollout_on_real_env_with_tiny_pcm_and_init_tracker():
     # encoder run over this episode's first three real pairs only
     td = env.rollout(4, ctrl)
     _, want = model.sequence(td["observation"][None, :3], td["action"][None, :3])
-    assert torch.allclose(ctrl.history.hidden, want.hidden, atol=1e-5)
+    assert torch.allclose(ctrl.history["hidden"], want["hidden"], atol=1e-5)
 
 
 def test_mujoco_dynamics_returns_match_the_real_env():
@@ -72,8 +72,8 @@ def test_true_simulator_mpc_beats_random_actions():
     env = make_env(ENV)
     env.set_seed(0)
     start = time.perf_counter()
-    ctrl = CEMController(MujocoDynamics(ENV), horizon=8, num_candidates=64, num_elites=8,
-                         iterations=3, seed=0)
+    ctrl = CEMController(MujocoDynamics(ENV), planning_horizon=8, num_candidates=64, top_k=8,
+                         optim_steps=3, seed=0)
     mpc = env.rollout(steps, ctrl)["next", "reward"].sum().item()
     elapsed = time.perf_counter() - start
     env.set_seed(0)
@@ -84,8 +84,8 @@ def test_true_simulator_mpc_beats_random_actions():
 
 def test_run_mpc_comparison_small():
     res = run_mpc_comparison(
-        ENV, {"pcm": tiny_pcm(), "pam": tiny_pcm(False)}, episodes=1, steps=3, horizon=3,
-        candidates=16, elites=4, iterations=2, regret_every=2, seed=0,
+        ENV, {"pcm": tiny_pcm(), "pam": tiny_pcm(False)}, episodes=1, steps=3, planning_horizon=3,
+        num_candidates=16, top_k=4, optim_steps=2, regret_every=2, seed=0,
     )
     assert list(res.runs) == ["pcm", "pam", "true"]
     for name, run in res.runs.items():
@@ -102,8 +102,8 @@ def test_runs_in_a_collector():
 
     env = make_env(ENV, seed=0)
     env.append_transform(InitTracker())
-    ctrl = CEMController(WorldModelDynamics(tiny_pcm(), env_id=ENV), horizon=3, num_candidates=16,
-                         num_elites=4, iterations=2)
+    ctrl = CEMController(WorldModelDynamics(tiny_pcm(), env_id=ENV), planning_horizon=3, num_candidates=16,
+                         top_k=4, optim_steps=2)
     collector = Collector(env, ctrl, frames_per_batch=3, total_frames=6, auto_register_policy_transforms=False)
     batches = list(collector)
     collector.shutdown()

@@ -20,23 +20,25 @@ def tiny_pcm(policy_conditioned=True):
 
 
 class Recorder:
-    """Wraps ``model.advance`` and ``model.step``; real advances have batch ``[B]`` (2-D obs)."""
+    """Wraps ``model.advance`` and the model's forward (every imagined step calls it); real
+    advances have batch ``[B]`` (2-D obs), imagined ones ``[B, K]``."""
 
     def __init__(self, model, monkeypatch):
         self.real, self.imagined_first = [], []
-        advance, step = model.advance, model.step
+        advance, forward = model.advance, model.forward
 
         def rec_advance(state, obs, action):
             if obs.dim() == 2:
                 self.real.append((obs.clone(), action.clone(), state))
             return advance(state, obs, action)
 
-        def rec_step(obs, action, state, *args, **kwargs):
-            self.imagined_first.append((obs.clone(), state))
-            return step(obs, action, state, *args, **kwargs)
+        def rec_forward(td, *args, **kwargs):
+            state = td.get("pcm", None)
+            self.imagined_first.append((td["observation"].clone(), None if state is None else state.clone()))
+            return forward(td, *args, **kwargs)
 
         monkeypatch.setattr(model, "advance", rec_advance)
-        monkeypatch.setattr(model, "step", rec_step)
+        monkeypatch.setattr(model, "forward", rec_forward)
 
 
 def expected_state(model, obs_seq, act_seq):
@@ -48,8 +50,8 @@ def expected_state(model, obs_seq, act_seq):
 
 
 def make_ctrl(model):
-    return CEMController(WorldModelDynamics(model), horizon=H, num_candidates=6, num_elites=2,
-                         iterations=ITERS, seed=0)
+    return CEMController(WorldModelDynamics(model), planning_horizon=H, num_candidates=6, top_k=2,
+                         optim_steps=ITERS, seed=0)
 
 
 def test_real_history_consumed_once_per_step_in_order(monkeypatch):
@@ -68,14 +70,14 @@ def test_real_history_consumed_once_per_step_in_order(monkeypatch):
         assert len(starts) == ITERS
         for obs_k, state_k in starts:
             assert obs_k.shape == (1, 6, OBS) and torch.equal(obs_k[0], o.expand(6, OBS))
-            assert torch.allclose(state_k.hidden[0], want.hidden.expand(6, *want.hidden.shape[1:]), atol=1e-6)
-            assert torch.allclose(state_k.embedding[0], want.embedding.expand(6, -1), atol=1e-6)
+            assert torch.allclose(state_k["hidden"][0], want["hidden"].expand(6, *want["hidden"].shape[1:]), atol=1e-6)
+            assert torch.allclose(state_k["embedding"][0], want["embedding"].expand(6, -1), atol=1e-6)
     # the real pairs (s_t, a_t), t < T - 1, each exactly once and in order (the last is pending)
     assert len(rec.real) == len(observations) - 1
     for t, (o, a, _) in enumerate(rec.real):
         assert torch.equal(o[0], observations[t]) and torch.equal(a[0], actions[t])
     want = expected_state(model, observations[:-1], actions[:-1])
-    assert torch.allclose(ctrl.history.hidden, want.hidden, atol=1e-6)
+    assert torch.allclose(ctrl.history["hidden"], want["hidden"], atol=1e-6)
 
 
 def test_episode_start_resets_history_via_is_init_and_reset(monkeypatch):
@@ -96,15 +98,15 @@ def test_episode_start_resets_history_via_is_init_and_reset(monkeypatch):
         assert torch.equal(got, obs[t])
     # the second episode's first real advance starts from the episode-start state
     start = model.initial_state((1,))
-    assert torch.allclose(rec.real[2][2].hidden, start.hidden)
+    assert torch.allclose(rec.real[2][2]["hidden"], start["hidden"])
     want = expected_state(model, obs[3:6], acts[3:6])
-    assert torch.allclose(ctrl.history.hidden, want.hidden, atol=1e-6)
+    assert torch.allclose(ctrl.history["hidden"], want["hidden"], atol=1e-6)
     # an explicit reset() forgets the pending pair too
     ctrl.reset()
     n = len(rec.real)
     ctrl(TensorDict({"observation": obs[0]}, []))
     assert len(rec.real) == n
-    assert torch.allclose(ctrl.history.hidden, start.hidden)
+    assert torch.allclose(ctrl.history["hidden"], start["hidden"])
 
 
 def test_step_count_zero_marks_episode_start(monkeypatch):
@@ -127,8 +129,8 @@ def test_partial_reset_in_a_batch_of_envs(monkeypatch):
             for o, f in zip(obs, flags)]
     row0 = expected_state(model, [obs[2][0]], [acts[2][0]])
     row1 = expected_state(model, [o[1] for o in obs[:3]], [a[1] for a in acts[:3]])
-    assert torch.allclose(ctrl.history.hidden[0], row0.hidden[0], atol=1e-6)
-    assert torch.allclose(ctrl.history.hidden[1], row1.hidden[0], atol=1e-6)
+    assert torch.allclose(ctrl.history["hidden"][0], row0["hidden"][0], atol=1e-6)
+    assert torch.allclose(ctrl.history["hidden"][1], row1["hidden"][0], atol=1e-6)
 
 
 def test_pam_has_no_history():
@@ -155,7 +157,8 @@ def test_world_model_rollout_matches_manual_loop_and_masks_after_termination():
         o, s, total, alive = obs, hist, 0.0, True
         with torch.no_grad():
             for t in range(5):
-                o, r, _, s = model.step(o, acts[:, k, t], s)
+                out = model(TensorDict({"observation": o, "action": acts[:, k, t], "pcm": s}, [1]))
+                o, r, s = out["next", "observation"], out["next", "reward"], out["next", "pcm"]
                 total += r.item() if alive else 0.0
                 alive = alive and not bool(term(o))
         assert abs(got[0, k].item() - total) < 1e-4

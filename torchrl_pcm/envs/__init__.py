@@ -1,6 +1,7 @@
-"""Environments: the imagined-rollout env :class:`PCMEnv` and rule-based termination."""
+"""Environments: the imagined-rollout env :class:`PCMEnv`, its one step, termination rules."""
 
-from torchrl_pcm.envs.pcm_env import NONFINITE_KEY, STEP_COUNT_KEY, PCMEnv, observations_from_env
+from torchrl_pcm.envs.pcm_env import PCMEnv, observations_from_env
+from torchrl_pcm.envs.step import ImaginedStep
 from torchrl_pcm.envs.termination import (
     TerminationRule,
     register_termination_fn,
@@ -9,8 +10,7 @@ from torchrl_pcm.envs.termination import (
 )
 
 __all__ = [
-    "NONFINITE_KEY",
-    "STEP_COUNT_KEY",
+    "ImaginedStep",
     "PCMEnv",
     "TerminationRule",
     "observations_from_env",

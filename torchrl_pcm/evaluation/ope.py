@@ -14,8 +14,10 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs.utils import set_exploration_type
 
-from torchrl_pcm.envs.pcm_env import NONFINITE_KEY, PCMEnv, _as_initial_observations
+from torchrl_pcm.envs.pcm_env import PCMEnv, as_initial_observations
 from torchrl_pcm.evaluation.results import ValueEstimate
+from torchrl_pcm.evaluation.returns import discounted_return
+from torchrl_pcm.keys import DEFAULT_GAMMA, NONFINITE
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
 __all__ = ["evaluate", "rollout_returns", "starting_observations"]
@@ -43,19 +45,15 @@ def rollout_returns(trajectory: TensorDictBase, gamma: float):
         >>> [x.tolist() for x in rollout_returns(td, 0.5)]
         [[1.5], [2.0], [2], [False]]
     """
-    reward = trajectory.get(("next", "reward")).squeeze(-1).double()
     done = trajectory.get(("next", "done")).squeeze(-1)
-    before = torch.cumsum(done.long(), -1) - done.long()
-    mask = before == 0  # steps up to and including the first done
-    steps = torch.arange(reward.shape[-1], dtype=torch.float64, device=reward.device)
-    discount = torch.as_tensor(gamma, dtype=torch.float64) ** steps
-    masked = torch.where(mask, reward, torch.zeros_like(reward))
-    nonfinite = trajectory.get(("next", *NONFINITE_KEY), None)
+    disc, undisc, lengths = discounted_return(trajectory.get(("next", "reward")).squeeze(-1), gamma, done)
+    nonfinite = trajectory.get(("next", *NONFINITE), None)
     if nonfinite is None:
-        bad = torch.zeros(mask.shape[:-1], dtype=torch.bool, device=mask.device)
-    else:
-        bad = (nonfinite.squeeze(-1) & mask).any(-1)
-    return (masked * discount).sum(-1), masked.sum(-1), mask.sum(-1), bad
+        bad = torch.zeros(done.shape[:-1], dtype=torch.bool, device=done.device)
+    else:  # a non-finite prediction up to and including the first done
+        before = (torch.cumsum(done.long(), -1) - done.long()) == 0
+        bad = (nonfinite.squeeze(-1) & before).any(-1)
+    return disc, undisc, lengths, bad
 
 
 def starting_observations(pool: torch.Tensor, num: int, seed: int = 0) -> torch.Tensor:
@@ -88,7 +86,7 @@ def evaluate(
     policies: Mapping,
     num_rollouts: int = 10,
     horizon: int = 1000,
-    gamma: float = 0.995,
+    gamma: float = DEFAULT_GAMMA,
     seed: int = 0,
     initial_observations=None,
     progress: bool = True,
@@ -163,7 +161,7 @@ def evaluate(
             "model_or_env must be a PolicyConditionedWorldModel or a PCMEnv, got "
             f"{type(model_or_env).__name__}"
         )
-    pool, _ = _as_initial_observations(initial_observations, env.model.obs_dim)
+    pool, _ = as_initial_observations(initial_observations, env.model.obs_dim)
     pool = env.initial_observations if pool is None else pool.to(env.device)
     if pool is None:
         raise ValueError(

@@ -6,7 +6,7 @@ import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 
-from torchrl_pcm.evaluation.metrics import summarize
+from torchrl_pcm.metrics import summarize
 from torchrl_pcm.evaluation.results import ValueEstimate
 
 __all__ = ["SelectionResult", "select"]
@@ -20,7 +20,7 @@ class SelectionResult:
         ranking: ``[(name, ValueEstimate), ...]`` sorted by ``value``, descending (ties keep the
             input order).
         true_values: ``{name: true value}`` if given to :func:`select`.
-        metrics: :func:`torchrl_pcm.evaluation.metrics.summarize` of true values vs estimates
+        metrics: :func:`torchrl_pcm.metrics.summarize` of true values vs estimates
             (``regret@k``, ``rank_correlation`` (Spearman), ``absolute_error``, ...), if true
             values were given.
 

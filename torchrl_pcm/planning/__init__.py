@@ -1,8 +1,6 @@
 """Model predictive control with CEM inside a learned (PCM/PAM) or true (MuJoCo) model."""
 
 from torchrl_pcm.planning.cem import (
-    PLAN_INIT_KEY,
-    PLAN_KEY,
     CEMController,
     cem_update,
     truncated_normal,
@@ -16,8 +14,6 @@ from torchrl_pcm.planning.models import (
 )
 
 __all__ = [
-    "PLAN_INIT_KEY",
-    "PLAN_KEY",
     "CEMController",
     "MPCComparison",
     "MPCRun",

@@ -9,10 +9,10 @@ Per call, for every real env in the batch:
 
 1. bookkeeping of the real trajectory (see :class:`CEMController`): the real-trajectory state
    (PCM: the encoder state) advances by the *previous* real ``(s, a)`` exactly once;
-2. ``iterations`` times: sample ``num_candidates`` action sequences ``[H, act_dim]`` from a
+2. ``optim_steps`` times: sample ``num_candidates`` action sequences ``[H, act_dim]`` from a
    truncated normal inside the action bounds around the current mean/std, score them with
    ``dynamics.rollout`` (predicted undiscounted reward sum; rewards after a predicted
-   termination are masked by the dynamics), keep the ``num_elites`` best and smooth:
+   termination are masked by the dynamics), keep the ``top_k`` best and smooth:
    ``mean <- alpha * mean + (1 - alpha) * elite_mean`` and the same for the variance;
 3. write ``mean[0]`` as ``"action"``.
 """
@@ -25,10 +25,10 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from torchrl_pcm.keys import PLAN, PLAN_INIT
+
 __all__ = ["CEMController", "cem_update", "truncated_normal"]
 
-PLAN_KEY = ("pcm", "plan")
-PLAN_INIT_KEY = ("pcm", "plan_init")
 
 
 def truncated_normal(
@@ -107,15 +107,13 @@ def cem_update(
 
 
 def _where(mask: torch.Tensor, new, old):
-    """Row-wise select over a nested structure (tensor, tuple/NamedTuple, None); mask is ``[B]``."""
+    """Row-wise select of a real-trajectory state (a tensor, a TensorDict or ``None``); mask ``[B]``."""
     if new is None or old is None:
         return new if old is None else old
+    if isinstance(new, TensorDictBase):
+        return new.where(mask, old)
     if isinstance(new, torch.Tensor):
-        m = mask.reshape(mask.shape + (1,) * (new.dim() - 1))
-        return torch.where(m, new, old)
-    if isinstance(new, tuple):
-        items = [_where(mask, n, o) for n, o in zip(new, old)]
-        return type(new)(*items) if hasattr(new, "_fields") else type(new)(items)
+        return torch.where(mask.reshape(mask.shape + (1,) * (new.dim() - 1)), new, old)
     raise TypeError(f"cannot select rows of a real-trajectory state of type {type(new).__name__}")
 
 
@@ -147,7 +145,9 @@ class CEMController(TensorDictModuleBase):
     Args:
         dynamics: a :class:`~torchrl_pcm.planning.models.PlanningDynamics`.
         action_low, action_high: bounds (default: the dynamics' ``action_low``/``action_high``).
-        horizon, num_candidates, num_elites, iterations, alpha: CEM settings.
+        planning_horizon, num_candidates, top_k, optim_steps: CEM settings, named as in
+            ``torchrl.modules.CEMPlanner`` (horizon, candidates per iteration, elites, iterations).
+        alpha: weight of the old mean/variance in the smoothed update.
         num_particles: each candidate is evaluated this many times (with sampled predictions
             when the dynamics is stochastic, e.g. ``WorldModelDynamics(model, sample=True)``) and
             its returns averaged.
@@ -155,8 +155,8 @@ class CEMController(TensorDictModuleBase):
             re-initialised to the middle of the bounds); the std always restarts at ``init_std``.
         init_std: initial std per dimension (default ``(high - low) / 2``).
         min_std: floor on the std during the iterations.
-        seed: seeds the controller's own ``torch.Generator`` (candidate sampling and sampled
-            predictions); independent of the global RNG.
+        seed: seeds the controller's own ``torch.Generator`` (candidate sampling); independent of
+            the global RNG. Sampled predictions use the planning env's own seeded generator.
         write_plan: also write the final mean plan ``[*B, H, act_dim]`` under ``("pcm", "plan")``
             and the mean CEM started from (warm start or middle of the bounds) under
             ``("pcm", "plan_init")``.
@@ -167,8 +167,8 @@ class CEMController(TensorDictModuleBase):
         >>> from tensordict import TensorDict
         >>> model = PolicyConditionedWorldModel(WorldModelConfig(obs_dim=3, act_dim=2, hidden_size=16,
         ...     encoder_hidden_size=8, embedding_size=4, decoder_hidden_size=16))
-        >>> ctrl = CEMController(WorldModelDynamics(model), horizon=3, num_candidates=16,
-        ...                      num_elites=4, iterations=2)
+        >>> ctrl = CEMController(WorldModelDynamics(model), planning_horizon=3, num_candidates=16,
+        ...                      top_k=4, optim_steps=2)
         >>> ctrl(TensorDict({"observation": torch.zeros(3)}, []))["action"].shape
         torch.Size([2])
     """
@@ -178,10 +178,10 @@ class CEMController(TensorDictModuleBase):
         dynamics,
         action_low=None,
         action_high=None,
-        horizon: int = 30,
+        planning_horizon: int = 30,
         num_candidates: int = 500,
-        num_elites: int = 50,
-        iterations: int = 25,
+        top_k: int = 50,
+        optim_steps: int = 25,
         alpha: float = 0.1,
         num_particles: int = 1,
         warm_start: bool = True,
@@ -191,14 +191,14 @@ class CEMController(TensorDictModuleBase):
         write_plan: bool = False,
     ):
         super().__init__()
-        for name, value in (("horizon", horizon), ("num_candidates", num_candidates),
-                            ("num_elites", num_elites), ("iterations", iterations),
+        for name, value in (("planning_horizon", planning_horizon), ("num_candidates", num_candidates),
+                            ("top_k", top_k), ("optim_steps", optim_steps),
                             ("num_particles", num_particles)):
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"CEMController: {name} must be a positive int, got {value!r}")
-        if num_elites > num_candidates:
+        if top_k > num_candidates:
             raise ValueError(
-                f"CEMController: num_elites ({num_elites}) must not exceed num_candidates ({num_candidates})"
+                f"CEMController: top_k ({top_k}) must not exceed num_candidates ({num_candidates})"
             )
         if not 0.0 <= alpha < 1.0:
             raise ValueError(f"CEMController: alpha must be in [0, 1), got {alpha}")
@@ -220,12 +220,12 @@ class CEMController(TensorDictModuleBase):
         self.register_buffer("action_high", high)
         std0 = (high - low) / 2 if init_std is None else torch.as_tensor(init_std, dtype=torch.float32)
         self.register_buffer("init_std", std0.expand(act_dim).clone())
-        self.horizon, self.num_candidates, self.num_elites = horizon, num_candidates, num_elites
-        self.iterations, self.alpha, self.num_particles = iterations, float(alpha), num_particles
+        self.planning_horizon, self.num_candidates, self.top_k = planning_horizon, num_candidates, top_k
+        self.optim_steps, self.alpha, self.num_particles = optim_steps, float(alpha), num_particles
         self.warm_start, self.min_std, self.seed = bool(warm_start), float(min_std), int(seed)
         self.write_plan = bool(write_plan)
         self.in_keys = ["observation"]
-        self.out_keys = ["action"] + ([PLAN_KEY, PLAN_INIT_KEY] if write_plan else [])
+        self.out_keys = ["action"] + ([PLAN, PLAN_INIT] if write_plan else [])
         self._generator: torch.Generator | None = None
         self.reset()
 
@@ -281,7 +281,7 @@ class CEMController(TensorDictModuleBase):
             ``(mean [B, H, act_dim], std [B, H, act_dim])`` after the last iteration.
         """
         B, device = obs.shape[0], obs.device
-        H, K, E, P = self.horizon, self.num_candidates, self.num_elites, self.num_particles
+        H, K, E, P = self.planning_horizon, self.num_candidates, self.top_k, self.num_particles
         low = self.action_low.to(device)
         high = self.action_high.to(device)
         gen = self._gen(device)
@@ -292,7 +292,7 @@ class CEMController(TensorDictModuleBase):
         var = (self.init_std.to(device) ** 2).expand(B, H, self.act_dim).clone()
         min_var = self.min_std ** 2
         plan_state = self.dynamics.initial(obs, history)
-        for _ in range(self.iterations):
+        for _ in range(self.optim_steps):
             std = var.clamp_min(min_var).sqrt()
             cand = truncated_normal(
                 mean.unsqueeze(1), std.unsqueeze(1), low, high,
@@ -300,10 +300,10 @@ class CEMController(TensorDictModuleBase):
             )
             if P > 1:
                 returns = self.dynamics.rollout(
-                    plan_state, cand.repeat_interleave(P, dim=1), generator=gen
+                    plan_state, cand.repeat_interleave(P, dim=1)
                 ).reshape(B, K, P).mean(-1)
             else:
-                returns = self.dynamics.rollout(plan_state, cand, generator=gen)
+                returns = self.dynamics.rollout(plan_state, cand)
             returns = torch.as_tensor(returns, device=device).reshape(B, K)
             returns = torch.nan_to_num(returns.float(), nan=-float("inf"))
             idx = returns.topk(E, dim=1).indices
@@ -332,7 +332,7 @@ class CEMController(TensorDictModuleBase):
             if bool(starts.any()):
                 self._history = _where(starts, self.dynamics.reset_history(B), self._history)
             mid = ((self.action_low + self.action_high) / 2).to(device)
-            init_mean = mid.expand(B, self.horizon, self.act_dim).clone()
+            init_mean = mid.expand(B, self.planning_horizon, self.act_dim).clone()
             if self.warm_start and self._plan is not None:
                 shifted = torch.cat([self._plan[:, 1:], mid.expand(B, 1, self.act_dim)], dim=1)
                 init_mean = torch.where(starts[:, None, None], init_mean, shifted)
@@ -343,7 +343,7 @@ class CEMController(TensorDictModuleBase):
             self._pending = torch.ones(B, dtype=torch.bool, device=device)
         tensordict.set("action", action.reshape(*batch_shape, self.act_dim).to(obs.dtype))
         if self.write_plan:
-            shape = (*batch_shape, self.horizon, self.act_dim)
-            tensordict.set(PLAN_KEY, mean.reshape(shape))
-            tensordict.set(PLAN_INIT_KEY, init_mean.reshape(shape))
+            shape = (*batch_shape, self.planning_horizon, self.act_dim)
+            tensordict.set(PLAN, mean.reshape(shape))
+            tensordict.set(PLAN_INIT, init_mean.reshape(shape))
         return tensordict

@@ -26,7 +26,8 @@ from collections.abc import Callable, Mapping
 
 import torch
 
-from torchrl_pcm.planning.cem import PLAN_INIT_KEY, PLAN_KEY, CEMController
+from torchrl_pcm.keys import PLAN, PLAN_INIT
+from torchrl_pcm.planning.cem import CEMController
 from torchrl_pcm.planning.models import MujocoDynamics, as_dynamics
 
 __all__ = ["MPCComparison", "MPCRun", "run_mpc_comparison"]
@@ -102,10 +103,10 @@ def run_mpc_comparison(
     models: Mapping[str, object],
     episodes: int = 1,
     steps: int = 1000,
-    horizon: int = 30,
-    candidates: int = 500,
-    elites: int = 50,
-    iterations: int = 25,
+    planning_horizon: int = 30,
+    num_candidates: int = 500,
+    top_k: int = 50,
+    optim_steps: int = 25,
     alpha: float = 0.1,
     particles: int = 1,
     warm_start: bool = True,
@@ -128,12 +129,13 @@ def run_mpc_comparison(
             :class:`~torchrl_pcm.PolicyConditionedWorldModel`, a checkpoint path, ``"true"``, or a
             planning dynamics (see :mod:`torchrl_pcm.planning.models`).
         episodes, steps: episodes per model and real steps per episode.
-        horizon, candidates, elites, iterations, alpha, particles, warm_start: CEM settings
-            (paper: 30, 500, 50, 25, 0.1, 1, warm start not specified).
+        planning_horizon, num_candidates, top_k, optim_steps, alpha, particles, warm_start: CEM
+            settings as in :class:`CEMController` (paper: 30, 500, 50, 25, 0.1, 1, warm start not
+            specified).
         include_true: add a run named ``"true"`` planning in the simulator itself.
         regret: compute regrets (module docstring) for every non-true model.
         regret_every: compute the regret every this many real steps (each costs one true-dynamics
-            CEM search: ``iterations * candidates * horizon`` simulator steps).
+            CEM search: ``optim_steps * num_candidates * planning_horizon`` simulator steps).
         seed: base seed.
         log: called with progress lines (e.g. ``print``).
 
@@ -141,9 +143,10 @@ def run_mpc_comparison(
         An :class:`MPCComparison` (``.table()``, ``.to_dict()``, ``.runs[name].episode_returns``).
 
     Examples:
-        >>> res = run_mpc_comparison("HalfCheetah-v5", {}, episodes=1, steps=5, horizon=3,
-        ...                          candidates=16, elites=4, iterations=2)  # doctest: +SKIP
-        >>> res.runs["true"].episode_returns  # doctest: +SKIP
+        >>> res = run_mpc_comparison("HalfCheetah-v5", {}, episodes=1, steps=2, planning_horizon=2,
+        ...                          num_candidates=4, top_k=2, optim_steps=1)
+        >>> len(res.runs["true"].rewards[0])
+        2
     """
     from torchrl_pcm.data import make_env
 
@@ -160,15 +163,12 @@ def run_mpc_comparison(
     if not entries:
         raise ValueError("run_mpc_comparison: no models to run (empty models and include_true=False)")
     dynamics = {name: as_dynamics(m, env_id, sample=particles > 1) for name, m in entries.items()}
-    settings = dict(
-        episodes=episodes, steps=steps, horizon=horizon, candidates=candidates, elites=elites,
-        iterations=iterations, alpha=alpha, particles=particles, warm_start=warm_start,
-        regret=regret, regret_every=regret_every, seed=seed,
-    )
     cem_kwargs = dict(
-        horizon=horizon, num_candidates=candidates, num_elites=elites, iterations=iterations,
-        alpha=alpha, warm_start=warm_start,
+        planning_horizon=planning_horizon, num_candidates=num_candidates, top_k=top_k,
+        optim_steps=optim_steps, alpha=alpha, warm_start=warm_start,
     )
+    settings = dict(episodes=episodes, steps=steps, **cem_kwargs, particles=particles,
+                    regret=regret, regret_every=regret_every, seed=seed)
     true_dyn = None
     if regret and any(not isinstance(d, MujocoDynamics) for d in dynamics.values()):
         true_dyn = next((d for d in dynamics.values() if isinstance(d, MujocoDynamics)), None)
@@ -203,8 +203,8 @@ def _regrets(td, true_dyn: MujocoDynamics, cem_kwargs: dict, seed: int, every: i
     out = []
     for t in range(0, td.shape[0], every):
         obs = td.get("observation")[t].reshape(1, -1)
-        model_plan = td.get(PLAN_KEY)[t].reshape(1, 1, *td.get(PLAN_KEY).shape[-2:])
-        init = td.get(PLAN_INIT_KEY)[t].reshape(1, *td.get(PLAN_KEY).shape[-2:])
+        model_plan = td.get(PLAN)[t].reshape(1, 1, *td.get(PLAN).shape[-2:])
+        init = td.get(PLAN_INIT)[t].reshape(1, *td.get(PLAN).shape[-2:])
         best, _ = reference.plan(obs, None, init)
         returns = true_dyn.true_returns(obs, torch.cat([best[:, None], model_plan], dim=1))[0]
         out.append(float(returns[0] - returns[1]))

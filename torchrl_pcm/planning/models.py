@@ -8,7 +8,7 @@ horizon); all tensors are torch tensors:
 - ``observe(history, obs [B, obs_dim], action [B, act_dim], next_obs [B, obs_dim]) -> history``:
   advance it with one real transition (called exactly once per real step);
 - ``initial(obs [B, obs_dim], history) -> plan_state``: what every candidate starts from;
-- ``rollout(plan_state, actions [B, K, H, act_dim], generator=None) -> returns [B, K]``: the
+- ``rollout(plan_state, actions [B, K, H, act_dim]) -> returns [B, K]``: the
   predicted undiscounted reward sum of each candidate, rewards after a predicted termination
   masked (the terminating step's reward counts).
 
@@ -24,7 +24,8 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from torchrl_pcm.world_model import EncoderState, PolicyConditionedWorldModel
+from torchrl_pcm.evaluation.returns import discounted_return
+from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
 __all__ = ["MujocoDynamics", "PlanningDynamics", "WorldModelDynamics", "as_dynamics"]
 
@@ -38,7 +39,7 @@ class PlanningDynamics:
         ...     action_low, action_high = torch.tensor([-1.0]), torch.tensor([1.0])
         ...     def initial(self, obs, history):
         ...         return obs
-        ...     def rollout(self, plan_state, actions, generator=None):
+        ...     def rollout(self, plan_state, actions):
         ...         return -((actions - 0.5) ** 2).sum((-1, -2))
         >>> Quadratic().rollout(None, torch.full((1, 2, 3, 1), 0.5)).tolist()
         [[-0.0, -0.0]]
@@ -59,27 +60,26 @@ class PlanningDynamics:
     def initial(self, obs: torch.Tensor, history):
         raise NotImplementedError
 
-    def rollout(self, plan_state, actions: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+    def rollout(self, plan_state, actions: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
 
 
 class WorldModelDynamics(PlanningDynamics):
-    """A :class:`~torchrl_pcm.PolicyConditionedWorldModel` (PCM or PAM) as a planning model.
+    """A learned PCM/PAM as a planning model: candidates are scored by the env's one step.
 
-    ``rollout`` runs ``H`` calls of ``model.step`` on the whole ``[B, K]`` batch of candidates
-    (eval mode, no autograd). For a PCM every candidate starts from the real encoder state (tiled,
-    not copied) and its encoder consumes its own imagined ``(s, a)``; ``observe`` advances the real
-    encoder state with ``model.advance``. PAM has no state.
+    ``rollout`` expands the start to ``[B, K]`` and runs :meth:`PCMEnv.lean_rollout
+    <torchrl_pcm.envs.PCMEnv.lean_rollout>` with the candidate actions, so planning sees exactly
+    the model OPE sees (the same clamps, non-finite guard and termination), and returns the
+    undiscounted reward sum up to and including each candidate's first termination. For a PCM
+    every candidate starts from the *real* trajectory's encoder state (a view, not a copy) and
+    its encoder then consumes its own imagined ``(s, a)``; ``observe`` advances the real state
+    with :meth:`ImaginedStep.observe <torchrl_pcm.envs.ImaginedStep.observe>`.
 
     Args:
-        model: the world model.
-        env_id: if given and :func:`~torchrl_pcm.envs.termination.termination_fn` knows it, its
-            rule decides predicted termination.
-        termination: as in :class:`~torchrl_pcm.envs.PCMEnv`: ``"auto"`` (the env's rule if an
-            env id is known, else the model's learned head if it has one, else none), ``"rule"``,
-            ``"model"``, ``"none"``, or a callable ``next_obs [..., obs_dim] -> bool [..., 1]``.
-        sample: sample predictions from the model's Gaussian (``generator`` from the controller)
-            instead of using the mean; use with ``CEMController(num_particles > 1)``.
+        model: a world model, or a ready :class:`~torchrl_pcm.envs.PCMEnv` (its termination and
+            sampling apply; its ``max_steps`` is ignored: a plan has its own horizon).
+        env_id, termination, sample, seed: passed to the ``PCMEnv`` built around a model
+            (``sample=True`` draws predictions: use with ``CEMController(num_particles > 1)``).
 
     Examples:
         >>> from torchrl_pcm.world_model import PolicyConditionedWorldModel, WorldModelConfig
@@ -93,88 +93,50 @@ class WorldModelDynamics(PlanningDynamics):
 
     def __init__(
         self,
-        model: PolicyConditionedWorldModel,
+        model,
         env_id: str | None = None,
         termination: str | Callable = "auto",
         sample: bool = False,
+        seed: int = 0,
     ):
-        self.model = model
-        self.obs_dim, self.act_dim = model.obs_dim, model.act_dim
-        self.action_low = model.action_low.detach().clone()
-        self.action_high = model.action_high.detach().clone()
-        self.stochastic = bool(sample)
-        self.sample = bool(sample)
-        self.termination = self._termination(termination, env_id if env_id is not None else model.env_id)
+        from torchrl_pcm.envs.pcm_env import PCMEnv
 
-    def _termination(self, termination, env_id):
-        has_head = bool(self.model.config.learned_termination)
-        if callable(termination):
-            return termination
-        if termination == "auto":
-            termination = "rule" if env_id is not None else ("model" if has_head else "none")
-        if termination == "rule":
-            if env_id is None:
-                raise ValueError("WorldModelDynamics: termination='rule' needs env_id")
-            from torchrl_pcm.envs.termination import termination_fn
-
-            return termination_fn(env_id)
-        if termination == "model":
-            if not has_head:
-                raise ValueError(
-                    "WorldModelDynamics: termination='model' but the model has no termination head "
-                    "(WorldModelConfig.learned_termination=False)"
-                )
-            return "model"
-        if termination == "none":
-            return None
-        raise ValueError(
-            f"WorldModelDynamics: termination must be 'auto', 'rule', 'model', 'none' or a callable, got {termination!r}"
-        )
+        if isinstance(model, PCMEnv):
+            self.env = model
+        else:
+            self.env = PCMEnv(model, torch.zeros(1, model.obs_dim), env_id=env_id,
+                              termination=termination, max_steps=None, sample=sample, seed=seed)
+        m = self.env.model
+        self.model = m
+        self.obs_dim, self.act_dim = m.obs_dim, m.act_dim
+        self.action_low = m.action_low.detach().clone()
+        self.action_high = m.action_high.detach().clone()
+        self.stochastic = self.env.sample
 
     def reset_history(self, batch_size: int):
         return self.model.initial_state((batch_size,))
 
     def observe(self, history, obs, action, next_obs=None):
-        if history is None:
-            return None
-        with torch.no_grad():
-            return self.model.advance(history, obs, action)
+        return self.env.step_module.observe(history, obs, action)
 
     def initial(self, obs, history):
-        return obs, history
+        return self.env.step_module.reset_state(obs.to(self.env.device, torch.float32), history)
 
-    def rollout(self, plan_state, actions, generator=None):
-        obs, history = plan_state
-        if actions.dim() != 4 or actions.shape[0] != obs.shape[0] or actions.shape[-1] != self.act_dim:
+    def imagine(self, plan_state, actions: torch.Tensor, record_keys=None):
+        """The imagined trajectories ``[B, K, H]`` of candidate actions ``[B, K, H, act_dim]``."""
+        B = plan_state.shape[0]
+        if actions.dim() != 4 or actions.shape[0] != B or actions.shape[-1] != self.act_dim:
             raise ValueError(
-                f"WorldModelDynamics.rollout: actions must be [B={obs.shape[0]}, K, H, act_dim={self.act_dim}], "
+                f"WorldModelDynamics: actions must be [B={B}, K, H, act_dim={self.act_dim}], "
                 f"got {tuple(actions.shape)}"
             )
-        B, K, H, _ = actions.shape
-        o = obs[:, None].expand(B, K, obs.shape[-1])
-        state = None
-        if history is not None:
-            state = EncoderState(
-                history.hidden[:, None].expand(B, K, *history.hidden.shape[1:]),
-                history.embedding[:, None].expand(B, K, history.embedding.shape[-1]),
-            )
-        returns = torch.zeros(B, K, device=obs.device)
-        alive = torch.ones(B, K, dtype=torch.bool, device=obs.device)
-        model = self.model
-        was_training = model.training
-        model.eval()
-        try:
-            with torch.no_grad():
-                for t in range(H):
-                    o, r, term, state = model.step(o, actions[:, :, t], state, self.sample, generator)
-                    returns = returns + torch.where(alive, r[..., 0], torch.zeros_like(returns))
-                    if self.termination is None:
-                        continue
-                    done = (term > 0.5) if self.termination == "model" else self.termination(o)
-                    alive = alive & ~done[..., 0]
-        finally:
-            model.train(was_training)
-        return returns
+        start = plan_state.unsqueeze(1).expand(B, actions.shape[1])
+        return self.env.lean_rollout(actions=actions, tensordict=start, break_when_all_done=False)
+
+    def rollout(self, plan_state, actions):
+        traj = self.imagine(plan_state, actions)
+        return discounted_return(traj.get(("next", "reward"))[..., 0], 1.0,
+                                 traj.get(("next", "done"))[..., 0])[0].float()
 
 
 class MujocoDynamics(PlanningDynamics):
@@ -240,7 +202,7 @@ class MujocoDynamics(PlanningDynamics):
         arr = torch.as_tensor(obs).detach().cpu().double().numpy().reshape(-1, self.obs_dim)
         return [tuple(np.asarray(x, dtype=np.float64) for x in self.state_fn(o)) for o in arr]
 
-    def rollout(self, plan_state, actions, generator=None):
+    def rollout(self, plan_state, actions):
         acts = torch.as_tensor(actions).detach().cpu().double().numpy()
         if acts.ndim != 4 or acts.shape[0] != len(plan_state) or acts.shape[-1] != self.act_dim:
             raise ValueError(

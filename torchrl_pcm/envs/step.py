@@ -1,0 +1,238 @@
+"""The one imagined step: every path that advances a learned model's state goes through it.
+
+:class:`ImaginedStep` is what :class:`~torchrl_pcm.envs.PCMEnv` hands to TorchRL's
+``ModelBasedEnvBase`` as its ``world_model``: ``PCMEnv._step`` is TorchRL's own (clone, call this
+module, keep the observation/reward/done keys), OPE's batched driver
+(:meth:`PCMEnv.lean_rollout <torchrl_pcm.envs.PCMEnv.lean_rollout>`) calls it once per step, and
+the MPC planner scores candidates through that same driver. So clamping, the non-finite guard,
+termination, step counting and truncation exist once.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Callable
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from torchrl_pcm.envs.termination import termination_fn
+from torchrl_pcm.keys import (
+    ACTION,
+    EMBEDDING,
+    HIDDEN,
+    IS_INIT,
+    NONFINITE,
+    OBSERVATION,
+    STEP_COUNT,
+    TERMINATION_PROB,
+)
+from torchrl_pcm.world_model import PolicyConditionedWorldModel
+
+__all__ = ["ImaginedStep", "TERMINATION_MODES"]
+
+TERMINATION_MODES = ("auto", "rule", "model", "none")
+
+
+class ImaginedStep(TensorDictModuleBase):
+    """One imagined transition of a world model, as a TensorDict module (any batch dims).
+
+    In order: clamp the action to the model's bounds (as the simulator clamps controls); predict
+    with the model (mean, or a draw with ``sample=True``) and advance its encoder; a row whose
+    prediction is NaN/inf keeps its last finite observation and encoder state, gets reward 0,
+    ``("pcm", "nonfinite")`` and terminates; clamp the observation to the data's range widened by
+    ``obs_margin`` of its span; decide termination; count the step and truncate at
+    ``max_steps``. It reads the state at the root and writes the next state at the root, as
+    TorchRL's ``ModelBasedEnvBase._step`` expects: ``observation``, ``reward``, ``terminated``,
+    ``truncated``, ``done``, ``step_count``, ``is_init`` (``False``) and ``pcm`` (``hidden``,
+    ``embedding``, ``nonfinite``).
+
+    Args:
+        model: a PCM or PAM world model.
+        termination: ``"rule"`` (``termination_fn(env_id)``), ``"model"`` (the model's learned
+            head: probability > 0.5, or a Bernoulli draw when ``sample=True``), ``"none"``, a
+            callable ``next_obs [..., obs_dim] -> bool [..., 1] or [...]``, or ``"auto"``:
+            ``"rule"`` if ``env_id`` is known, else ``"model"`` if the model has a termination
+            head, else ``"none"``.
+        env_id: the gymnasium id whose rule ``termination="rule"`` uses.
+        max_steps: truncate after this many steps since reset (``None``: never).
+        sample: draw predictions (and learned terminations) instead of using the mean.
+        obs_margin: the clamp margin, a fraction of the data's observation range.
+        generator: the ``torch.Generator`` of the sampling noise.
+
+    Examples:
+        >>> from torchrl_pcm.world_model import WorldModelConfig
+        >>> model = PolicyConditionedWorldModel(WorldModelConfig(obs_dim=3, act_dim=1,
+        ...     hidden_size=16, encoder_hidden_size=8, embedding_size=4, decoder_hidden_size=16))
+        >>> step = ImaginedStep(model, max_steps=2)
+        >>> td = TensorDict({"observation": torch.zeros(5, 3), "action": torch.full((5, 1), 9.0),
+        ...                  "pcm": model.initial_state((5,))}, batch_size=[5])
+        >>> out = step(step(td.clone()).set("action", torch.zeros(5, 1)))
+        >>> out["step_count"][0].item(), out["truncated"].all().item(), out["done"].all().item()
+        (2, True, True)
+    """
+
+    def __init__(
+        self,
+        model: PolicyConditionedWorldModel,
+        termination: str | Callable = "auto",
+        *,
+        env_id: str | None = None,
+        max_steps: int | None = None,
+        sample: bool = False,
+        obs_margin: float = 0.1,
+        generator: torch.Generator | None = None,
+    ):
+        super().__init__()
+        if not isinstance(model, PolicyConditionedWorldModel):
+            raise TypeError(f"model must be a PolicyConditionedWorldModel, got {type(model).__name__}")
+        if max_steps is not None and (isinstance(max_steps, bool) or int(max_steps) < 1):
+            raise ValueError(f"max_steps must be a positive int or None, got {max_steps!r}")
+        if not obs_margin >= 0:
+            raise ValueError(f"obs_margin must be >= 0, got {obs_margin!r}")
+        self.model = model
+        self.env_id = env_id
+        self.max_steps = None if max_steps is None else int(max_steps)
+        self.sample = bool(sample)
+        self.obs_margin = float(obs_margin)
+        self.generator = generator
+        self.mode, self._rule = self._resolve_termination(termination)
+        self._bounds = None  # the observation clamp range, computed on first use
+        state = [HIDDEN, EMBEDDING] if model.policy_conditioned else []
+        self.in_keys = [OBSERVATION, ACTION, STEP_COUNT, *state]
+        self.out_keys = [OBSERVATION, "reward", "terminated", "truncated", "done", STEP_COUNT,
+                         IS_INIT, NONFINITE, *state]
+
+    def _resolve_termination(self, termination):
+        if callable(termination):
+            return "callable", termination
+        if termination not in TERMINATION_MODES:
+            raise ValueError(
+                f"termination must be one of {TERMINATION_MODES} or a callable, got {termination!r}"
+            )
+        has_head = bool(self.model.config.learned_termination)
+        if termination == "auto":
+            termination = "rule" if self.env_id is not None else ("model" if has_head else "none")
+        if termination == "rule":
+            if self.env_id is None:
+                raise ValueError(
+                    "termination='rule' needs env_id (e.g. env_id='Hopper-v5') or a "
+                    "TrajectoryDataset with info.env_id as initial_observations"
+                )
+            return "rule", termination_fn(self.env_id)
+        if termination == "model" and not has_head:
+            raise ValueError(
+                "termination='model' but the model has no termination head "
+                "(WorldModelConfig.learned_termination=False); use 'rule', 'none' or a callable"
+            )
+        return termination, None
+
+    def observation_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The clamp range: the data's ``[min, max]`` widened by ``obs_margin`` of its span.
+
+        Computed once per device/dtype from the model's ``obs_low``/``obs_high`` buffers.
+        """
+        low, high = self.model.obs_low, self.model.obs_high
+        key = (id(low), low._version, id(high), high._version)  # in-place updates bump _version
+        if self._bounds is not None and self._bounds[0] == key:
+            return self._bounds[1]
+        span = high - low
+        with warnings.catch_warnings():  # inf - inf where the range is unknown
+            warnings.simplefilter("ignore")
+            known = torch.isfinite(span)
+            bounds = (torch.where(known, low - self.obs_margin * span, torch.full_like(low, -math.inf)),
+                      torch.where(known, high + self.obs_margin * span, torch.full_like(high, math.inf)))
+        self._bounds = (key, bounds)
+        return bounds
+
+    def terminated(self, next_obs: torch.Tensor, termination_prob: torch.Tensor | None) -> torch.Tensor:
+        """The termination rule of this step, bool ``[*B, 1]``."""
+        batch = next_obs.shape[:-1]
+        if self.mode == "none":
+            return torch.zeros((*batch, 1), dtype=torch.bool, device=next_obs.device)
+        if self.mode == "model":
+            if self.sample:
+                draw = torch.rand(termination_prob.shape, generator=self.generator,
+                                  device=termination_prob.device, dtype=termination_prob.dtype)
+                return draw < termination_prob
+            return termination_prob > 0.5
+        out = torch.as_tensor(self._rule(next_obs), device=next_obs.device).to(torch.bool)
+        if out.shape == batch:
+            out = out.unsqueeze(-1)
+        if out.shape != (*batch, 1):
+            raise ValueError(
+                f"termination callable returned shape {list(out.shape)} for next_obs "
+                f"{list(next_obs.shape)}; expected {[*batch, 1]} or {list(batch)}"
+            )
+        return out
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        m = self.model
+        obs = tensordict.get(OBSERVATION)
+        batch = obs.shape[:-1]
+        # the executed action is the clamped one (the input is a copy the caller owns)
+        tensordict.set(ACTION, torch.clamp(tensordict.get(ACTION), m.action_low, m.action_high))
+        state = tensordict.get("pcm").select("hidden", "embedding") if m.policy_conditioned else None
+        pred = m(tensordict, sample=self.sample, generator=self.generator).pop("next")
+        next_obs, reward = pred.get(OBSERVATION), pred.get("reward")
+        # a row sum is non-finite iff some entry is NaN/inf (or it overflows): one cheap reduction
+        check = next_obs.sum(-1, keepdim=True) + reward
+        if state is not None:
+            check = check + pred.get(EMBEDDING).sum(-1, keepdim=True)
+        finite = torch.isfinite(check)
+        next_state = pred.get("pcm").select("hidden", "embedding") if state is not None else None
+        if not bool(finite.all()):  # rare: keep the last finite values, never propagate NaN/inf
+            next_obs = torch.where(finite, next_obs, obs)
+            reward = torch.where(finite, reward, torch.zeros_like(reward))
+            if state is not None:
+                next_state = next_state.where(finite.squeeze(-1), state)
+        low, high = self.observation_bounds()
+        next_obs = torch.clamp(next_obs, low, high)
+        terminated = self.terminated(next_obs, pred.get(TERMINATION_PROB, None)) | ~finite
+        steps = tensordict.get(STEP_COUNT, None)
+        steps = (torch.zeros((*batch, 1), dtype=torch.int64, device=obs.device) if steps is None
+                 else steps) + 1
+        truncated = (torch.zeros_like(terminated) if self.max_steps is None
+                     else steps >= self.max_steps)
+        pcm = {"nonfinite": ~finite}
+        if next_state is not None:
+            pcm.update(hidden=next_state.get("hidden"), embedding=next_state.get("embedding"))
+        tensordict.update({
+            OBSERVATION: next_obs, "reward": reward, "terminated": terminated,
+            "truncated": truncated, "done": terminated | truncated, STEP_COUNT: steps,
+            IS_INIT: torch.zeros_like(terminated), "pcm": pcm,
+        })
+        return tensordict
+
+    def reset_state(self, observation: torch.Tensor, state: TensorDictBase | None = None,
+                    step_count: torch.Tensor | None = None) -> TensorDict:
+        """The root entries of an episode start at ``observation`` ``[*B, obs_dim]``.
+
+        ``state`` (the ``"pcm"`` encoder entries) and ``step_count`` default to a fresh start;
+        pass them to continue a trajectory (e.g. MPC from the real trajectory's encoder state).
+        """
+        batch = observation.shape[:-1]
+        dev = observation.device
+        false = torch.zeros((*batch, 1), dtype=torch.bool, device=dev)
+        pcm = TensorDict({"nonfinite": false.clone()}, batch_size=batch, device=dev)
+        if self.model.policy_conditioned:
+            pcm.update(self.model.initial_state(batch) if state is None
+                       else state.select("hidden", "embedding"))
+        if step_count is None:
+            step_count = torch.zeros((*batch, 1), dtype=torch.int64, device=dev)
+        return TensorDict({
+            OBSERVATION: observation, STEP_COUNT: step_count, IS_INIT: ~false, "pcm": pcm,
+            "done": false, "terminated": false.clone(), "truncated": false.clone(),
+        }, batch_size=batch, device=dev)
+
+    @torch.no_grad()
+    def observe(self, state: TensorDictBase | None, obs: torch.Tensor, action: torch.Tensor):
+        """Advance the encoder state with a *real* ``(s_t, a_t)`` (action clamped as in :meth:`forward`).
+
+        The bookkeeping of a real trajectory (MPC on the real system); ``None`` for PAM.
+        """
+        m = self.model
+        action = torch.clamp(action, m.action_low, m.action_high)
+        return m.advance(state, obs, action)
