@@ -15,9 +15,9 @@ Examples:
 __version__ = "0.1.0"
 
 from torchrl_pcm import keys, metrics  # noqa: E402
-from torchrl_pcm.data import TrajectoryDataset, collect, true_value  # noqa: E402  (true_value: moving to evaluation)
+from torchrl_pcm.data import TrajectoryDataset, collect  # noqa: E402
 from torchrl_pcm.envs import PCMEnv  # noqa: E402
-from torchrl_pcm.evaluation import evaluate, select  # noqa: E402
+from torchrl_pcm.evaluation import evaluate, select, true_value  # noqa: E402
 from torchrl_pcm.objectives import PCMLoss  # noqa: E402
 from torchrl_pcm.planning import CEMController  # noqa: E402
 from torchrl_pcm.policies import load_policy  # noqa: E402

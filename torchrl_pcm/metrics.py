@@ -188,7 +188,8 @@ def regret_at_k(
         The regret as a fraction of the true range.
 
     Examples:
-        >>> # best true is index 2 (v = 1); top-1 by estimate is index 1 (v = (5 - 0) / 10)
+        The best policy is index 2 (v = 1); the top-1 by estimate is index 1 (v = 0.5):
+
         >>> regret_at_k([0.0, 5.0, 10.0], [1.0, 3.0, 2.0])
         0.5
         >>> regret_at_k([0.0, 5.0, 10.0], [1.0, 3.0, 2.0], k=2)

@@ -13,7 +13,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.record.loggers import get_logger
 from tqdm.auto import tqdm
 
-from torchrl_pcm.data.collect import env_action_bounds
+from torchrl_pcm.envs.factory import env_action_bounds
 from torchrl_pcm.keys import MASK
 from torchrl_pcm.objectives import PCMLoss, total_loss
 from torchrl_pcm.world_model import (

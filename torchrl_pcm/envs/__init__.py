@@ -1,5 +1,6 @@
 """Environments: the imagined-rollout env :class:`PCMEnv`, its one step, termination rules."""
 
+from torchrl_pcm.envs.factory import env_action_bounds, make_env
 from torchrl_pcm.envs.pcm_env import PCMEnv, observations_from_env
 from torchrl_pcm.envs.step import ImaginedStep
 from torchrl_pcm.envs.termination import (
@@ -13,6 +14,8 @@ __all__ = [
     "ImaginedStep",
     "PCMEnv",
     "TerminationRule",
+    "env_action_bounds",
+    "make_env",
     "observations_from_env",
     "register_termination_fn",
     "supported_env_ids",

@@ -473,14 +473,18 @@ def observations_from_env(env, num: int, seed: int = 0) -> torch.Tensor:
     or as ``"observation"`` with ``set_state=True``.
 
     Args:
-        env: a TorchRL env with batch size ``[]`` or ``[k]`` (e.g. ``torchrl_pcm.data.make_env``).
+        env: a TorchRL env with batch size ``[]`` or ``[k]`` (e.g. ``torchrl_pcm.envs.make_env``).
         num: number of observations.
         seed: reset ``i`` of a batch-``[]`` env uses seed ``seed + i``.
 
     Examples:
-        >>> # from torchrl_pcm.data import make_env
-        >>> # starts = observations_from_env(make_env("Hopper-v5"), 10)
-        >>> # env = PCMEnv(model, starts, env_id="Hopper-v5")
+        >>> from torchrl_pcm.envs import make_env
+        >>> from torchrl_pcm.world_model import PolicyConditionedWorldModel, WorldModelConfig
+        >>> starts = observations_from_env(make_env("Hopper-v5"), 10)
+        >>> env = PCMEnv(PolicyConditionedWorldModel(WorldModelConfig(obs_dim=11, act_dim=3)),
+        ...              starts, env_id="Hopper-v5")
+        >>> starts.shape, env.termination
+        (torch.Size([10, 11]), 'rule')
     """
     out = []
     count = 0

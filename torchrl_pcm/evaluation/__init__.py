@@ -4,6 +4,7 @@ from torchrl_pcm.evaluation.ope import evaluate, rollout_returns, starting_obser
 from torchrl_pcm.evaluation.results import ValueEstimate
 from torchrl_pcm.evaluation.returns import discounted_return
 from torchrl_pcm.evaluation.selection import SelectionResult, select
+from torchrl_pcm.evaluation.true_value import true_value
 
 __all__ = [
     "SelectionResult",
@@ -13,4 +14,5 @@ __all__ = [
     "rollout_returns",
     "select",
     "starting_observations",
+    "true_value",
 ]

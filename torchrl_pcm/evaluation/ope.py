@@ -130,9 +130,15 @@ def evaluate(
         per-rollout returns and lengths, number of rollouts stopped by a non-finite prediction).
 
     Examples:
-        >>> # est = evaluate(model, {"ppo": load_policy("zoo/Hopper-v5/ppo.json")},
-        >>> #                initial_observations=dataset, env_id="Hopper-v5")
-        >>> # est["ppo"].value, est["ppo"].ci_low, est["ppo"].ci_high
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl_pcm.world_model import PolicyConditionedWorldModel, WorldModelConfig
+        >>> model = PolicyConditionedWorldModel(WorldModelConfig(obs_dim=3, act_dim=1, hidden_size=16,
+        ...     encoder_hidden_size=8, embedding_size=4, decoder_hidden_size=16))
+        >>> policy = TensorDictModule(torch.nn.Linear(3, 1), ["observation"], ["action"])
+        >>> est = evaluate(model, {"linear": policy}, num_rollouts=4, horizon=20,
+        ...                initial_observations=torch.zeros(5, 3), progress=False)
+        >>> est["linear"].lengths, est["linear"].ci_low <= est["linear"].value <= est["linear"].ci_high
+        ([20, 20, 20, 20], True)
     """
     from tqdm.auto import tqdm
 

@@ -132,9 +132,18 @@ def select(
         A :class:`SelectionResult`.
 
     Examples:
-        >>> # res = select(model, candidates, initial_observations=dataset, env_id="Hopper-v5",
-        >>> #              true_values=truth)
-        >>> # res.best, res.metrics["regret@1"]; print(res.table())
+        >>> import torch
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl_pcm.world_model import PolicyConditionedWorldModel, WorldModelConfig
+        >>> model = PolicyConditionedWorldModel(WorldModelConfig(obs_dim=3, act_dim=1, hidden_size=16,
+        ...     encoder_hidden_size=8, embedding_size=4, decoder_hidden_size=16))
+        >>> candidates = {f"lin{i}": TensorDictModule(torch.nn.Linear(3, 1), ["observation"], ["action"])
+        ...               for i in range(3)}
+        >>> res = select(model, candidates, true_values={"lin0": 0.0, "lin1": 5.0, "lin2": 10.0},
+        ...              initial_observations=torch.zeros(5, 3), num_rollouts=2, horizon=10,
+        ...              progress=False)
+        >>> sorted(res.names) == sorted(candidates), 0.0 <= res.metrics["regret@1"] <= 1.0
+        (True, True)
     """
     if isinstance(model_or_env, Mapping):
         estimates = dict(model_or_env)

@@ -148,7 +148,7 @@ def run_mpc_comparison(
         >>> len(res.runs["true"].rewards[0])
         2
     """
-    from torchrl_pcm.data import make_env
+    from torchrl_pcm.envs.factory import make_env
 
     if episodes < 1 or steps < 1 or regret_every < 1:
         raise ValueError(
