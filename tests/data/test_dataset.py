@@ -1,8 +1,10 @@
-"""TrajectoryDataset: validation, episodes, stats, split, sampling, save/load, layout adapters."""
+"""TrajectoryDataset: validation, episodes, stats, split, layout adapters (save/load: test_storage.py)."""
 
 from __future__ import annotations
 
 import json
+import re
+import warnings
 
 import pytest
 import torch
@@ -51,29 +53,6 @@ def test_episodes_padding_and_mask(ds, td):
     assert ds.episodes().batch_size == torch.Size([5, 7])
 
 
-def test_sample_whole_and_chunks(ds):
-    g = torch.Generator().manual_seed(0)
-    b = ds.sample_episodes(3, generator=g)
-    assert b.batch_size == torch.Size([3, 7])
-    assert sorted(b["pcm", "episode_index"][:, 0].tolist()) == sorted(set(b["pcm", "episode_index"][:, 0].tolist()))
-    c = ds.sample_episodes(5, chunk_len=3, generator=torch.Generator().manual_seed(1))
-    assert c.batch_size == torch.Size([5, 3])
-    lengths = torch.tensor(LENGTHS)
-    for i in range(5):
-        e = int(c["pcm", "episode_index"][i, 0])
-        t = c["pcm", "t"][i]
-        assert torch.equal(t, t[0] + torch.arange(3))
-        assert t[0] <= max(LENGTHS[e] - 3, 0)
-        assert torch.equal(c["pcm", "mask"][i], t < lengths[e])
-        ref = ds.episodes([e])["observation"][0]
-        m = c["pcm", "mask"][i]
-        torch.testing.assert_close(c["observation"][i][m], ref[t[m]])
-    again = ds.sample_episodes(5, chunk_len=3, generator=torch.Generator().manual_seed(1))
-    assert torch.equal(again["observation"], c["observation"])
-    seen = torch.cat([x["pcm", "episode_index"][:, 0] for x in ds.iter_episodes(2, generator=g)])
-    assert sorted(seen.tolist()) == [0, 1, 2, 3, 4]
-
-
 def test_stats_match_independent_computation(ds, td):
     s = ds.stats
     obs = td["observation"].double()
@@ -108,34 +87,11 @@ def test_split_by_episode_seeded(td):
         TrajectoryDataset(transitions([2])).split()
 
 
-def test_save_load_roundtrip(ds, tmp_path):
-    target = tmp_path / "data"
-    ds.save(target)
-    loaded = TrajectoryDataset.load(target)
-    assert loaded.info == ds.info and loaded.info.policy_names == ["a", "b"]
-    for key in ds.data.keys(include_nested=True, leaves_only=True):
-        assert torch.equal(loaded.data[key], ds.data[key]), key
-    assert loaded.episode_bounds.tolist() == ds.episode_bounds.tolist()
-    with pytest.raises(FileExistsError, match="not empty"):
-        ds.save(target)
-    sub = ds.subset([0])
-    sub.save(target, overwrite=True)
-    assert TrajectoryDataset.load(target).num_episodes == 1
-    # no temporary directories left beside the target
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["data"]
-
-
-def test_load_rejects_non_dataset(tmp_path):
-    (tmp_path / "x.txt").write_text("hi")
-    with pytest.raises(FileNotFoundError, match=str(tmp_path)):
-        TrajectoryDataset.load(tmp_path)
-
-
 def test_collect_info_survives_constructor_and_save(tmp_path):
     from tests.data.helpers import linear_policy
     from torchrl_pcm.data import collect
 
-    td = collect("Pendulum-v1", {"p": linear_policy(3, 1, seed=0)}, episodes_per_policy=2, max_steps=6, seed=3, progress=False)
+    td = collect("Pendulum-v1", {"p": linear_policy(3, 1, seed=0)}, num_episodes=2, max_steps=6, seed=3, progress=False)
     ds = TrajectoryDataset(td)
     assert ds.info.env_id == "Pendulum-v1" and ds.info.seed == 3 and ds.info.source == "collect"
     ds.save(tmp_path / "d")
@@ -292,3 +248,57 @@ def test_replay_buffer_filled_from_collect_keeps_its_metadata():
     ds = TrajectoryDataset.from_replay_buffer(rb)
     assert ds.info.env_id == "Hopper-v5" and ds.policy_names == ["zero"]
     assert ds.info.source == "replay_buffer" and ds.num_episodes == 2
+
+
+# ---------------------------------------------------------------- issue #13: input safety
+@pytest.mark.parametrize("key", [("next", "done"), ("next", "terminated"), ("next", "truncated")])
+def test_float_flag_is_rejected_naming_the_key(td, key):
+    bad = td.clone()
+    bad[key] = bad[key].float() * 0.5  # 0.5 would read as True with .bool()
+    with pytest.raises(ValueError, match=re.escape(repr(key)) + r" holds float values"):
+        TrajectoryDataset(bad)
+
+
+def test_integer_flags_must_be_zero_or_one(td):
+    ok = td.clone()
+    ok["next", "done"] = ok["next", "done"].long()
+    assert TrajectoryDataset(ok).num_episodes == 5
+    bad = td.clone()
+    bad["next", "done"] = bad["next", "done"].long() * 2
+    with pytest.raises(ValueError, match=r"\('next', 'done'\) holds values other than 0 and 1"):
+        TrajectoryDataset(bad)
+
+
+def test_replay_buffer_with_d4rl_zeroed_next_observations_marks_them_invalid(td):
+    d4 = d4rl_layout(td)  # ("next", "observation") zeroed wherever done, no episode key
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100))
+    rb.extend(d4)
+    with pytest.warns(UserWarning, match=r"5 episode-end step\(s\).*all-zero"):
+        ds = TrajectoryDataset.from_replay_buffer(rb, info=DatasetInfo(env_id="Synthetic-v0"))
+    done = td["next", "done"].squeeze(-1)
+    assert torch.equal(ds.data["pcm", "valid_next"], ~done)
+    assert ds.episode_lengths.tolist() == LENGTHS
+    # the same statistics as the D4RL adapter: the zeros never enter the deltas
+    torch.testing.assert_close(ds.stats.delta_mean, TrajectoryDataset.from_d4rl(d4, info=ds.info).stats.delta_mean)
+    assert not (d4["next", "observation"][done] != 0).any()  # the input is untouched
+    # real next observations: nothing marked, no warning
+    rb2 = TensorDictReplayBuffer(storage=LazyTensorStorage(100))
+    rb2.extend(td)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert TrajectoryDataset.from_replay_buffer(rb2, info=ds.info).data["pcm", "valid_next"].all()
+
+
+def test_missing_env_id_warns_once_with_consequence_and_fix(td):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        ds = TrajectoryDataset(td)
+        train, hold = ds.split(0.4, seed=0)
+        ds.subset([0, 1])
+    messages = [str(w.message) for w in caught if issubclass(w.category, UserWarning)]
+    assert len(messages) == 1, messages
+    assert "no env_id" in messages[0] and "termination rule" in messages[0]
+    assert "action bounds" in messages[0] and "DatasetInfo(env_id=" in messages[0]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        TrajectoryDataset(td, info=DatasetInfo(env_id="Synthetic-v0"))

@@ -1,0 +1,89 @@
+"""DatasetStats: the normalisation statistics a world model is built with."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+
+import torch
+from tensordict import TensorDictBase
+
+from torchrl_pcm import keys
+
+__all__ = ["DatasetStats", "compute_stats"]
+
+
+@dataclasses.dataclass
+class DatasetStats:
+    """Normalisation statistics of a dataset (float32 tensors, std floored at ``eps``).
+
+    Attributes:
+        obs_mean, obs_std: over every step's ``observation``.
+        delta_mean, delta_std: of ``next_obs - obs`` over transitions with a valid next observation.
+        reward_mean, reward_std: of ``("next", "reward")``, shape ``[1]``.
+        obs_min, obs_max: elementwise range of ``observation``.
+        eps: the floor applied to the standard deviations.
+
+    Examples:
+        >>> s = DatasetStats.from_dict(DatasetStats.from_dict(dict(
+        ...     obs_mean=[0.0], obs_std=[1.0], delta_mean=[0.0], delta_std=[1.0], reward_mean=[0.0],
+        ...     reward_std=[1.0], obs_min=[-1.0], obs_max=[1.0], eps=1e-6)).to_dict())
+        >>> s.obs_std
+        tensor([1.])
+    """
+
+    obs_mean: torch.Tensor
+    obs_std: torch.Tensor
+    delta_mean: torch.Tensor
+    delta_std: torch.Tensor
+    reward_mean: torch.Tensor
+    reward_std: torch.Tensor
+    obs_min: torch.Tensor
+    obs_max: torch.Tensor
+    eps: float = 1e-6
+
+    def to_dict(self) -> dict:
+        """JSON-ready dict (tensors as lists)."""
+        return {
+            f.name: (getattr(self, f.name).tolist() if f.name != "eps" else self.eps)
+            for f in dataclasses.fields(self)
+        }
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> DatasetStats:
+        kw = {k: (torch.as_tensor(v, dtype=torch.float32) if k != "eps" else float(v)) for k, v in d.items()}
+        return cls(**kw)
+
+
+def compute_stats(data: TensorDictBase, eps: float = 1e-6) -> DatasetStats:
+    """Statistics of validated transitions ``[N]``, standard deviations floored at ``eps``.
+
+    The deltas ``next_obs - obs`` count only transitions with ``("pcm", "valid_next")``.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({"observation": torch.tensor([[0.0], [2.0]]), "next": {
+        ...     "observation": torch.tensor([[1.0], [0.0]]), "reward": torch.ones(2, 1)},
+        ...     "pcm": {"valid_next": torch.tensor([True, False])}}, [2])
+        >>> s = compute_stats(td)
+        >>> s.obs_mean.tolist(), s.delta_mean.tolist()
+        ([1.0], [1.0])
+    """
+    obs = data.get(keys.OBSERVATION).double()
+    delta = (data.get(keys.NEXT_OBSERVATION).double() - obs)[data.get(keys.VALID_NEXT)]
+    rew = data.get(keys.REWARD).double()
+    width = obs.shape[-1]
+
+    def ms(x, width):
+        if x.shape[0] == 0:
+            return torch.zeros(width), torch.ones(width)
+        std = x.std(0, unbiased=False) if x.shape[0] > 1 else torch.zeros(width, dtype=x.dtype)
+        return x.mean(0).float(), std.clamp_min(eps).float()
+
+    om, os_ = ms(obs, width)
+    dm, ds = ms(delta, width)
+    rm, rs = ms(rew, 1)
+    return DatasetStats(
+        obs_mean=om, obs_std=os_, delta_mean=dm, delta_std=ds, reward_mean=rm, reward_std=rs,
+        obs_min=obs.min(0).values.float(), obs_max=obs.max(0).values.float(), eps=eps,
+    )
