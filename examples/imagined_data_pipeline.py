@@ -29,7 +29,7 @@ Facts this relies on (see ``torchrl_pcm/envs/pcm_env.py``):
 - a ``Collector`` resets the env without a tensordict, so the env's own ``batch_size`` decides
   how many imagined rollouts run side by side (``evaluate`` and the planners instead use
   ``batch_size=()`` and pass the batch in the reset tensordict);
-- ``truncated`` is set when ``("pcm", "step_count")`` reaches ``max_steps`` (the imagined
+- ``truncated`` is set when ``"step_count"`` reaches ``max_steps`` (the imagined
   horizon), ``terminated`` by the task's termination rule (from the model's ``env_id``);
   ``done = terminated | truncated``. The collector resets finished rows to fresh starts with a
   fresh encoder state, and ``SACLoss`` bootstraps through truncations (it reads
@@ -168,8 +168,8 @@ def main(a: Args) -> dict:
         # step_mdp moved ("next", "pcm", "hidden") to the root: inside an episode the next step's
         # state is this step's next state; after a done the row restarts from the episode-start state.
         carried = torch.equal(hidden[:, 1:][~done[:, :-1]], next_hidden[:, :-1][~done[:, :-1]])
-        at_start = batch["pcm", "step_count"].squeeze(-1) == 0
-        fresh = torch.allclose(hidden[at_start], start_state.hidden.expand_as(hidden[at_start]))
+        at_start = batch["step_count"].squeeze(-1) == 0
+        fresh = torch.allclose(hidden[at_start], start_state["hidden"].expand_as(hidden[at_start]))
         moved = bool((next_hidden != hidden).any())
         terminated = int(batch["next", "terminated"].sum())
         truncated = int(batch["next", "truncated"].sum())

@@ -6,6 +6,7 @@ import json
 
 import pytest
 import torch
+from tensordict import TensorDict
 
 from torchrl_pcm.cli import build_parser, main
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
@@ -42,13 +43,18 @@ def test_collect_then_train_pcm_and_pam(dataset_dir, tmp_path):
         assert main(["train", "--data", str(dataset_dir), "--out", str(out), *flag, *TINY_TRAIN]) == 0
         model = PolicyConditionedWorldModel.load(out).eval()
         assert model.policy_conditioned is conditioned and model.env_id == "Hopper-v5"
-        state = model.initial_state((2,))
         obs = model.initial_observations[:2]
-        next_obs, reward, _, _ = model.step(obs, torch.zeros(2, 3), state)
-        assert torch.isfinite(next_obs).all() and torch.isfinite(reward).all()
+
+        def predict(m):
+            td = TensorDict({"observation": obs, "action": torch.zeros(2, 3)}, [2])
+            if m.policy_conditioned:
+                td.set("pcm", m.initial_state((2,)))
+            return m(td)["next"]
+
+        pred = predict(model)
+        assert torch.isfinite(pred["observation"]).all() and torch.isfinite(pred["reward"]).all()
         again = PolicyConditionedWorldModel.load(model.save(tmp_path / "again.pt")).eval()
-        torch.testing.assert_close(again.step(obs, torch.zeros(2, 3), again.initial_state((2,)))[0],
-                                   next_obs, rtol=0, atol=0)
+        torch.testing.assert_close(predict(again)["observation"], pred["observation"], rtol=0, atol=0)
         assert (tmp_path / f"model{len(flag)}" / "last.pt").exists()
 
 
