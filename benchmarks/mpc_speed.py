@@ -32,6 +32,7 @@ import time
 import torch
 from tensordict import TensorDict
 
+from benchmarks._bare import bare_step
 from torchrl_pcm.planning import CEMController, MujocoDynamics, WorldModelDynamics
 from torchrl_pcm.world_model import PolicyConditionedWorldModel, WorldModelConfig
 
@@ -49,10 +50,7 @@ def raw_steps(model, obs, history, actions, optim_steps):
             o = obs[:, None].expand(1, K, OBS_DIM)
             s = None if history is None else history.unsqueeze(1).expand(1, K)
             for t in range(H):
-                a = actions[:, :, t]
-                pred = model.predict(o, a, None if s is None else s["embedding"])
-                s = model.advance(s, o, a)
-                o = o + pred.loc[..., :OBS_DIM] * model.delta_std + model.delta_mean
+                o, _, s = bare_step(model, o, actions[:, :, t], s)
 
 
 def bench_model(name, model, args):

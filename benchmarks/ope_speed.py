@@ -5,7 +5,7 @@ such baselines are timed on the same modules (default-architecture PCM with rand
 Hopper shapes, 11 different 64-64 tanh MLP policies, no termination so every rollout runs the
 full horizon):
 
-- batch-1 raw loop: per step ``a = net(obs)``, ``model.step``, the Hopper termination rule and
+- batch-1 raw loop: per step ``a = net(obs)``, ``bare_step`` (``benchmarks/_bare.py``), the Hopper termination rule and
   a Python-float reward sum (``.item()``), i.e. the reference loop without its numpy copies;
 - batch-1 env.rollout: ``PCMEnv.rollout`` of one rollout at batch 1.
 
@@ -25,6 +25,7 @@ import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
 
+from benchmarks._bare import bare_step
 from torchrl_pcm.envs import PCMEnv, termination_fn
 from torchrl_pcm.evaluation import evaluate
 from torchrl_pcm.world_model import PolicyConditionedWorldModel, WorldModelConfig
@@ -47,7 +48,7 @@ def batch1_raw(model, net, obs0, horizon, gamma, rule):
     ret, disc = 0.0, 1.0
     for _ in range(horizon):
         a = net(obs)
-        obs, r, _, state = model.step(obs, a, state)
+        obs, r, state = bare_step(model, obs, a, state)
         ret += disc * float(r.item())
         disc *= gamma
         rule(obs)  # the reference code checks its termination rule every step

@@ -4,7 +4,8 @@ Same modules in all three: a default-architecture PCM (paper appendix B: dynamic
 3-layer GRU encoder of 128, embedding 128) with random weights and Hopper shapes (obs 11,
 act 3), and a 64-64 tanh MLP policy. No termination (every row runs the whole horizon).
 
-- raw: ``a = net(obs); obs, r, _, state = model.step(obs, a, state)`` in a Python loop.
+- raw: ``a = net(obs); obs, r, state = bare_step(model, obs, a, state)`` in a Python loop (the
+  model's prediction and encoder update on plain tensors, no env rules: ``benchmarks/_bare.py``).
 - env.rollout: ``env.rollout(T, policy, tensordict=env.reset(batch_size=B), auto_reset=False,
   break_when_any_done=False)``.
 - lean: ``env.lean_rollout(policy, T, start)`` (what ``evaluate`` uses).
@@ -22,6 +23,7 @@ import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
 
+from benchmarks._bare import bare_step
 from torchrl_pcm.envs import PCMEnv
 from torchrl_pcm.world_model import PolicyConditionedWorldModel, WorldModelConfig
 
@@ -42,7 +44,7 @@ def raw_loop(model, net, obs, steps):
     state = model.initial_state(obs.shape[:-1])
     for _ in range(steps):
         a = net(obs)
-        obs, _, _, state = model.step(obs, a, state)
+        obs, _, state = bare_step(model, obs, a, state)
     return obs
 
 

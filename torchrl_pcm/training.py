@@ -104,8 +104,17 @@ class WorldModelTrainer:
         out_dir: where checkpoints (``last.pt``, ``best.pt``) and logs go; ``None`` keeps nothing.
 
     Examples:
-        >>> trainer = WorldModelTrainer(model, dataset, TrainingConfig(max_updates=100), out_dir="runs/pcm")  # doctest: +SKIP
-        >>> model = trainer.fit()  # doctest: +SKIP
+        >>> from torchrl_pcm.data import TrajectoryDataset, collect
+        >>> from torchrl_pcm.policies import RandomPolicy
+        >>> data = TrajectoryDataset(collect("Hopper-v5", {"rand": RandomPolicy(3, -1.0, 1.0, seed=0)},
+        ...                                  num_episodes=4, max_steps=20, progress=False))
+        >>> model = build_model(data, hidden_size=16, encoder_hidden_size=8, embedding_size=4,
+        ...                     decoder_hidden_size=16)
+        >>> config = TrainingConfig(max_updates=4, eval_every=2, batch_episodes=2, logger=None,
+        ...                         progress=False)
+        >>> trainer = WorldModelTrainer(model, data, config)
+        >>> trainer.fit() is model, trainer.updates, [h["updates"] for h in trainer.history]
+        (True, 4, [2, 4])
     """
 
     def __init__(
@@ -355,8 +364,14 @@ def train(
         **model_overrides: fields of :class:`~torchrl_pcm.WorldModelConfig` (e.g. ``embedding_size``).
 
     Examples:
-        >>> model = train(dataset, config=TrainingConfig(max_updates=500))  # doctest: +SKIP
-        >>> model.save("pcm.pt")  # doctest: +SKIP
+        >>> from torchrl_pcm.data import TrajectoryDataset, collect
+        >>> from torchrl_pcm.policies import RandomPolicy
+        >>> data = TrajectoryDataset(collect("Hopper-v5", {"rand": RandomPolicy(3, -1.0, 1.0, seed=0)},
+        ...                                  num_episodes=4, max_steps=20, progress=False))
+        >>> model = train(data, config=TrainingConfig(max_updates=2, logger=None, progress=False),
+        ...               hidden_size=16, encoder_hidden_size=8, embedding_size=4, decoder_hidden_size=16)
+        >>> model.env_id, model.initial_observations.shape
+        ('Hopper-v5', torch.Size([4, 11]))
     """
     config = config or TrainingConfig()
     torch.manual_seed(config.seed)
