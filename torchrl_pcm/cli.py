@@ -7,33 +7,113 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import pickle
 import sys
+import time
+import zipfile
 from pathlib import Path
 
 from torchrl_pcm.policies.spec import POLICY_SPEC_HELP
 
 
-def _policies(specs: list[str], env_id: str) -> dict:
+def _policies(specs: list[str], env_id: str, factory: str | None = None) -> dict:
     from torchrl_pcm.policies import make_policy
 
     policies = {}
     for spec in specs:
-        name, module = make_policy(spec, env_id)
+        try:
+            name, module = make_policy(spec, env_id, factory=factory)
+        except (pickle.UnpicklingError, EOFError, RuntimeError, zipfile.BadZipFile) as err:
+            # torch.load of a damaged file; any other RuntimeError is not the user's to fix
+            source = _spec_file(spec)
+            if source is None or (isinstance(err, RuntimeError) and "zip archive" not in str(err)):
+                raise
+            raise ValueError(f"policy spec {spec!r}: {source} is corrupt or not a torch.save file "
+                             f"({type(err).__name__}: {err})") from err
         if name in policies:
-            raise SystemExit(f"error: two policies are named {name!r}; give one a name with @NAME")
-        policies[name] = module
-    return policies
+            first = policies[name][0]
+            given = f"--policy {spec!r} is given twice" if first == spec else f"{first!r} and {spec!r}"
+            raise ValueError(f"two policies are named {name!r} ({given}); give one a name with @NAME")
+        policies[name] = (spec, module)
+    return {name: module for name, (_, module) in policies.items()}
+
+
+def _spec_file(spec: str) -> Path | None:
+    """The existing file a policy spec loads, if it loads one."""
+    from torchrl_pcm.policies.spec import parse_policy_spec
+
+    try:
+        source = parse_policy_spec(spec)[0]
+    except ValueError:
+        return None
+    if source.startswith("sb3:"):
+        zip_part, sep, _ = source[len("sb3:"):].partition(".zip:")
+        source = zip_part + ".zip" if sep else zip_part
+    path = Path(os.path.expanduser(source))
+    return path if path.is_file() else None
 
 
 def _write_json(path: str | None, payload) -> None:
     if path is None:
         return
+    from torchrl_pcm.reporting import write_json
+
+    print(f"wrote {write_json(path, payload)}")
+
+
+def _naming(err: OSError, path) -> OSError:
+    """``err`` with ``path`` as its file name when it has none (``torch.save`` to an open file)."""
+    return err if err.filename is not None else OSError(err.errno, err.strerror or str(err), str(path))
+
+
+def _check_output_file(path: str, flag: str) -> None:
+    """Fail before any work when ``path`` cannot become a file (a directory, a file as parent)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(payload, indent=2))
-    tmp.replace(path)
-    print(f"wrote {path}")
+    if path.is_dir():
+        example = path / ("model.pt" if flag == "--out" else "results.json")
+        raise ValueError(f"{flag} {path} is a directory; give the file to write, e.g. {example}")
+    _check_parent(path, flag)
+
+
+def _check_output_dir(path: str, flag: str, overwrite: bool) -> None:
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{flag} {path} exists and is not a directory")
+    if path.is_dir() and any(path.iterdir()) and not overwrite:
+        raise ValueError(f"{flag} {path} is not empty; pass --overwrite to replace it")
+    _check_parent(path, flag)
+
+
+def _check_parent(path: Path, flag: str) -> None:
+    parent = path.absolute().parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ValueError(f"{flag} {path}: {parent} is a file, not a directory")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ValueError(f"{flag} {path}: no permission to write in {parent}")
+
+
+def _read_true_values(path: str) -> dict[str, float]:
+    """``{name: value}`` from a ``true-value --json`` file or a plain ``{name: value}`` object."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"true-values file not found: {path}")
+    try:
+        payload = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path} is not valid JSON: {err}") from None
+    if not isinstance(payload, dict):
+        raise ValueError(f"{path} must hold a JSON object {{policy name: value or {{\"value\": value}}}}, "
+                         f"got a {type(payload).__name__}")
+    out = {}
+    for name, entry in payload.items():
+        value = entry.get("value") if isinstance(entry, dict) else entry
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ValueError(f"{path}: the true value of {name!r} must be a number, got {value!r}")
+        out[name] = float(value)
+    return out
 
 
 def _print_values(results) -> None:
@@ -46,7 +126,8 @@ def _print_values(results) -> None:
 def cmd_collect(args) -> None:
     from torchrl_pcm.data import TrajectoryDataset, collect
 
-    data = collect(args.env, _policies(args.policy, args.env), num_episodes=args.episodes,
+    _check_output_dir(args.out, "--out", args.overwrite)
+    data = collect(args.env, _policies(args.policy, args.env, args.policy_factory), num_episodes=args.episodes,
                    max_steps=args.max_steps, seed=args.seed, progress=not args.quiet)
     dataset = TrajectoryDataset(data)
     out = dataset.save(args.out, overwrite=args.overwrite)
@@ -59,7 +140,7 @@ def cmd_true_value(args) -> None:
     results = {
         name: true_value(args.env, policy, num_episodes=args.episodes, gamma=args.gamma,
                          max_steps=args.max_steps, seed=args.seed, name=name, progress=not args.quiet)
-        for name, policy in _policies(args.policy, args.env).items()
+        for name, policy in _policies(args.policy, args.env, args.policy_factory).items()
     }
     _print_values(results)
     _write_json(args.json, {name: r.to_dict() for name, r in results.items()})
@@ -71,6 +152,11 @@ def cmd_train(args) -> None:
     from torchrl_pcm.data import TrajectoryDataset
     from torchrl_pcm.training import TrainingConfig, WorldModelTrainer, build_model
 
+    _check_output_file(args.out, "--out")
+    run_dir = Path(args.run_dir) if args.run_dir else Path(args.out).with_suffix("")
+    if run_dir.exists() and not run_dir.is_dir():
+        raise ValueError(f"run directory {run_dir} exists and is not a directory; pass --run-dir")
+    started = time.time()
     dataset = TrajectoryDataset.load(args.data)
     logger = None if args.logger == "none" else args.logger
     overrides = {k: v for k, v in dict(
@@ -78,7 +164,6 @@ def cmd_train(args) -> None:
         chunk_len=args.chunk_len, max_time_s=args.max_time, eval_every=args.eval_every,
         patience=args.patience, action_weight=args.action_weight,
     ).items() if v is not None}
-    run_dir = Path(args.run_dir) if args.run_dir else Path(args.out).with_suffix("")
     if args.resume:
         trainer = WorldModelTrainer.resume(args.resume, dataset, out_dir=run_dir, logger=logger,
                                  progress=not args.quiet, **overrides)
@@ -88,8 +173,18 @@ def cmd_train(args) -> None:
         model_overrides = {k: v for k, v in dict(embedding_size=args.embedding_size).items() if v is not None}
         model = build_model(dataset, policy_conditioned=not args.pam, **model_overrides)
         trainer = WorldModelTrainer(model, dataset, config, out_dir=run_dir)
-    model = trainer.fit()
-    model.save(args.out)
+    try:
+        model = trainer.fit()
+    except KeyboardInterrupt:
+        last = run_dir / "last.pt"
+        if last.is_file() and last.stat().st_mtime >= started:
+            raise _Interrupted(f"interrupted; the run's last checkpoint is {last} "
+                               f"(continue with --resume {last})") from None
+        raise _Interrupted("interrupted before the first checkpoint; nothing was saved") from None
+    try:
+        model.save(args.out)
+    except OSError as err:
+        raise _naming(err, args.out) from err
     kind = "PCM" if model.policy_conditioned else "PAM"
     print(f"{kind} trained for {trainer.updates} updates, best holdout dynamics MSE "
           f"{trainer.best_score:.5f}; saved to {args.out} (checkpoints and logs in {run_dir})")
@@ -102,7 +197,7 @@ def _model_and_policies(args):
     env_id = args.env or model.env_id
     if env_id is None:
         raise ValueError(f"{args.model} does not record its task; pass --env ENV")
-    return model, env_id, _policies(args.policy, env_id)
+    return model, env_id, _policies(args.policy, env_id, args.policy_factory)
 
 
 def _ope_kwargs(args, model, env_id) -> dict:
@@ -134,18 +229,12 @@ def cmd_evaluate(args) -> None:
 def cmd_select(args) -> None:
     from torchrl_pcm.evaluation import select
 
+    true_values = _read_true_values(args.true_values) if args.true_values else None
     model, env_id, policies = _model_and_policies(args)
-    true_values = None
-    if args.true_values:
-        path = Path(args.true_values)
-        if not path.is_file():
-            raise FileNotFoundError(f"true-values file not found: {path}")
-        payload = json.loads(path.read_text())
-        true_values = {name: entry["value"] if isinstance(entry, dict) else float(entry)
-                       for name, entry in payload.items()}
+    if true_values is not None:
         missing = sorted(set(policies) - set(true_values))
         if missing:
-            raise ValueError(f"{path} has no true value for {missing}")
+            raise ValueError(f"{args.true_values} has no true value for {missing}")
     result = select(model, policies, true_values=true_values, **_ope_kwargs(args, model, env_id))
     print(result.table())
     print(f"selected: {result.best}")
@@ -183,6 +272,33 @@ def cmd_quickstart(args) -> None:
 
 
 # ---------------------------------------------------------------------------- parser
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors: ``torchrl-pcm train: error: ... (see --help)``, status 2."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _discount(text: str) -> float:
+    try:
+        gamma = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"gamma must be a number in [0, 1], got {text!r}") from None
+    if not 0.0 <= gamma <= 1.0:  # also rejects nan
+        raise argparse.ArgumentTypeError(f"gamma must be in [0, 1], got {text}")
+    return gamma
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
 class _Formatter(argparse.RawDescriptionHelpFormatter):
     """Keeps the policy-spec epilog's layout and shows each real default (not None/False)."""
 
@@ -196,7 +312,7 @@ class _Formatter(argparse.RawDescriptionHelpFormatter):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="torchrl-pcm", formatter_class=_Formatter,
         description="Policy-conditioned environment models for TorchRL: judge, pick and plan with "
                     "policies without touching the real system.",
@@ -206,6 +322,8 @@ def build_parser() -> argparse.ArgumentParser:
     # made training updates 10-20x slower (measured on the 2-core development machine).
     parser.add_argument("--threads", type=int, default=1,
                         help="torch CPU threads; 0 keeps torch's own choice")
+    parser.add_argument("--debug", action="store_true",
+                        help="show the full traceback of an error (also: TORCHRL_PCM_DEBUG=1)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     def add(name, func, help_text):
@@ -228,8 +346,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--env", required=True, help="gymnasium id, e.g. Hopper-v5")
     p.add_argument("--policy", action="append", required=True, metavar="SPEC",
                    help="a behaviour policy (repeat for several; syntax below)")
-    p.add_argument("--episodes", type=int, default=10, help="episodes per policy")
-    p.add_argument("--max-steps", type=int, default=1000, help="step limit per episode")
+    p.add_argument("--policy-factory", default=None, metavar="MODULE:FUNCTION",
+                   help="builds the module of every PATH.pt policy that holds a state_dict "
+                        "(spec syntax below; MODULE is imported: your own code)")
+    p.add_argument("--episodes", type=_positive_int, default=10, help="episodes per policy")
+    p.add_argument("--max-steps", type=_positive_int, default=1000, help="step limit per episode")
     p.add_argument("--seed", type=int, default=0, help="base reset seed")
     p.add_argument("--out", required=True, help="dataset directory to create")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset directory")
@@ -237,9 +358,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("true-value", cmd_true_value, "Monte-Carlo value of policies in the real env.")
     p.add_argument("--env", required=True, help="gymnasium id, e.g. Hopper-v5")
     p.add_argument("--policy", action="append", required=True, metavar="SPEC", help="policy (repeatable)")
-    p.add_argument("--episodes", type=int, default=10, help="episodes per policy")
-    p.add_argument("--gamma", type=float, default=0.995, help="discount")
-    p.add_argument("--max-steps", type=int, default=1000, help="step limit per episode")
+    p.add_argument("--policy-factory", default=None, metavar="MODULE:FUNCTION",
+                   help="builds the module of every PATH.pt policy that holds a state_dict "
+                        "(spec syntax below; MODULE is imported: your own code)")
+    p.add_argument("--episodes", type=_positive_int, default=10, help="episodes per policy")
+    p.add_argument("--gamma", type=_discount, default=0.995, help="discount")
+    p.add_argument("--max-steps", type=_positive_int, default=1000, help="step limit per episode")
     p.add_argument("--seed", type=int, default=0, help="base seed (disjoint from collect's seeds)")
     p.add_argument("--json", default=None, help="write the results to this JSON file")
 
@@ -265,10 +389,13 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--model", required=True, help="a model file from `train`")
         p.add_argument("--policy", action="append", required=True, metavar="SPEC",
                        help="a target policy (repeatable; syntax below)")
+        p.add_argument("--policy-factory", default=None, metavar="MODULE:FUNCTION",
+                       help="builds the module of every PATH.pt policy that holds a state_dict "
+                            "(spec syntax below; MODULE is imported: your own code)")
         p.add_argument("--env", default=None, help="gymnasium id (default: the one the model was trained on)")
         p.add_argument("--rollouts", type=int, default=10, help="imagined rollouts per policy")
         p.add_argument("--horizon", type=int, default=1000, help="rollout length")
-        p.add_argument("--gamma", type=float, default=0.995, help="discount")
+        p.add_argument("--gamma", type=_discount, default=0.995, help="discount")
         p.add_argument("--seed", type=int, default=0, help="seed of start states and stochastic policies")
         p.add_argument("--sample", action="store_true", help="sample model predictions instead of the mean")
         p.add_argument("--data", default=None,
@@ -308,20 +435,58 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class _Interrupted(KeyboardInterrupt):
+    """Ctrl-C, with what the command managed to save."""
+
+
+# Errors that bad input raises (a missing or damaged file, a wrong value, a full disk): one line
+# and status 2. Anything else is a bug and keeps its traceback; --debug shows it for these too.
+USER_ERRORS = (ValueError, KeyError, TypeError, OSError, ImportError, EOFError, pickle.UnpicklingError)
+
+
+def _one_line(err: BaseException) -> str:
+    if isinstance(err, OSError) and err.filename is not None:
+        message = f"{err.filename}: {err.strerror or err}"
+    elif isinstance(err, KeyError) and err.args:
+        message = str(err.args[0])
+    else:
+        message = str(err) or type(err).__name__
+    lines = [line.strip() for line in message.splitlines() if line.strip()]
+    message = lines[0] if lines else type(err).__name__
+    if len(lines) > 1:
+        message += " [...] (--debug shows all)"
+    if isinstance(err, KeyError | TypeError):
+        message += f" ({type(err).__name__}; --debug shows the traceback)"
+    return message
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run the command line; returns the exit status (0, 2 for a user error, 130 for Ctrl-C)."""
     parser = build_parser()
-    args = parser.parse_args(argv)
-    if args.threads < 0:
-        parser.error(f"--threads must be >= 0, got {args.threads}")
+    try:
+        args = parser.parse_args(argv)
+        if args.threads < 0:
+            parser.error(f"--threads must be >= 0, got {args.threads}")
+    except SystemExit as done:  # --help, or a one-line usage error (_Parser.error)
+        return done.code if isinstance(done.code, int) else 0
+    debug = args.debug or os.environ.get("TORCHRL_PCM_DEBUG", "") not in ("", "0")
     if args.threads:
         import torch
 
         torch.set_num_threads(args.threads)
     try:
+        if getattr(args, "json", None):
+            _check_output_file(args.json, "--json")
         args.func(args)
-    except (ValueError, KeyError, FileNotFoundError, FileExistsError, ImportError) as err:
-        message = err.args[0] if isinstance(err, KeyError) and err.args else err
-        print(f"torchrl-pcm {args.command}: error: {message}", file=sys.stderr)
+    except KeyboardInterrupt as err:
+        if debug:
+            raise
+        print(f"torchrl-pcm {args.command}: {err or 'interrupted'}", file=sys.stderr)
+        return 130
+    except USER_ERRORS as err:
+        if debug:
+            raise
+        print(f"torchrl-pcm {args.command}: error: {_one_line(err)}", file=sys.stderr)
         return 2
     return 0
 

@@ -8,7 +8,6 @@ simulator, and compare: a table, a JSON file and a plot.
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from pathlib import Path
 
@@ -18,7 +17,7 @@ from torchrl_pcm.data import TrajectoryDataset, collect, true_value
 from torchrl_pcm.evaluation import evaluate
 from torchrl_pcm.metrics import summarize
 from torchrl_pcm.policies import make_policy
-from torchrl_pcm.reporting import plot_estimates
+from torchrl_pcm.reporting import plot_estimates, write_json
 from torchrl_pcm.training import WorldModelTrainer, TrainingConfig, build_model
 
 DEFAULT_BEHAVIOUR = (
@@ -136,7 +135,7 @@ def run_quickstart(config: QuickstartConfig | None = None) -> dict:
         "metrics": metrics,
         "timings_s": timings,
     }
-    (out / "results.json").write_text(json.dumps(results, indent=2))
+    write_json(out / "results.json", results)  # strict JSON: an undefined metric is null
     print("\n" + comparison_table(names, truth, estimates, metrics))
     print(f"\nplot: {plot}\nresults: {out / 'results.json'}")
     return results

@@ -1,12 +1,69 @@
-"""Tables and plots of value estimates, for people rather than programs."""
+"""Tables and plots of value estimates, for people rather than programs; strict JSON output."""
 
 from __future__ import annotations
 
+import errno
+import json
 import math
+import os
+import uuid
 from collections.abc import Mapping
 from pathlib import Path
 
 from torchrl_pcm.evaluation.results import ValueEstimate
+
+
+def json_safe(obj):
+    """``obj`` with every non-finite float (NaN, +-inf) as ``None``, ready for strict JSON.
+
+    Also turns tuples into lists and NumPy scalars and arrays into Python numbers and lists.
+    JSON has no NaN: ``json.dumps`` writes a bare ``NaN`` that strict parsers (``jq``,
+    JavaScript, ``json.loads(..., parse_constant=...)``) reject.
+
+    Examples:
+        >>> json_safe({"value": float("nan"), "ci": (1.0, float("inf")), "n": 3})
+        {'value': None, 'ci': [1.0, None], 'n': 3}
+    """
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, Mapping):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [json_safe(v) for v in obj]
+    if hasattr(obj, "tolist") and type(obj).__module__ == "numpy":  # NumPy scalar or array
+        return json_safe(obj.tolist())
+    return obj
+
+
+def write_json(path: str | os.PathLike, payload, indent: int | None = 2) -> Path:
+    """Write ``payload`` as strict JSON (non-finite floats as ``null``), atomically.
+
+    The text goes to a temporary file beside ``path``, which is then renamed over it, so a
+    failed write (a full disk) never leaves a truncated file. Files are created with the
+    user's umask (``tempfile.mkstemp`` would make them ``0600``).
+
+    Raises:
+        IsADirectoryError: ``path`` is a directory.
+        OSError: the write failed; the error names ``path``.
+    """
+    path = Path(path)
+    text = json.dumps(json_safe(payload), indent=indent, allow_nan=False) + "\n"
+    if path.is_dir():
+        raise IsADirectoryError(errno.EISDIR, "is a directory, not a file", str(path))
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, path)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        if err.filename in (None, str(tmp)):
+            raise OSError(err.errno, err.strerror or str(err), str(path)) from err
+        raise
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
 
 
 def value_table(results: Mapping[str, ValueEstimate]) -> str:
