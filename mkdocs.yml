@@ -21,6 +21,7 @@ nav:
       - Policy selection: howto/ops.md
       - Model predictive control: howto/mpc.md
   - Command line: cli.md
+  - Reliability: reliability.md
   - API reference: api.md
   - Benchmarks: benchmarks.md
 
