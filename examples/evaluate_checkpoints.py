@@ -179,7 +179,7 @@ def main(a: Args) -> dict:
     # starting states (and model noise with --sample), not the model's own error, so expect the
     # true value to fall outside it when the model is off.
     mode = ExplorationType.DETERMINISTIC if a.deterministic else ExplorationType.RANDOM
-    estimates = torchrl_pcm.evaluate(model, checkpoints, num_rollouts=a.rollouts, horizon=a.horizon,
+    estimates = torchrl_pcm.evaluate(model, checkpoints, num_rollouts=a.rollouts, max_steps=a.horizon,
                                      gamma=a.gamma, seed=a.seed, progress=a.progress,
                                      exploration_type=mode, sample=a.sample)
 

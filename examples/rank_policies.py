@@ -125,7 +125,7 @@ def main(a: Args) -> dict:
 
     # 4. Rank: every candidate is rolled out from the same seeded starts in one batched call.
     result = torchrl_pcm.select(model, candidates, true_values=truth, num_rollouts=a.rollouts,
-                                horizon=a.horizon, gamma=a.gamma, seed=a.seed, progress=a.progress)
+                                max_steps=a.horizon, gamma=a.gamma, seed=a.seed, progress=a.progress)
     print("\n" + result.table(digits=1))
     print(f"\nselected: {result.best}")
     if truth is not None:

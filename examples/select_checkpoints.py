@@ -197,7 +197,7 @@ def estimate(a: Args, kind: str, dataset, candidates: dict) -> dict[str, float]:
                            settings=FQESettings(n_steps=a.fqe_steps, target_update_interval=5, seed=a.seed))
     else:
         est = evaluate(world_model(a, kind, dataset), candidates, num_rollouts=a.rollouts,
-                       horizon=a.max_steps, gamma=a.gamma, seed=a.seed, initial_observations=dataset,
+                       max_steps=a.max_steps, gamma=a.gamma, seed=a.seed, initial_observations=dataset,
                        env_id=a.env_id, progress=False)
     return {n: e.value for n, e in est.items()}
 

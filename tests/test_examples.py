@@ -128,7 +128,7 @@ def test_evaluate_checkpoints(runs):
     # the printed estimates are what evaluate() gives in-process with the saved model and seeds
     model = PolicyConditionedWorldModel.load(out / "pcm.pt")
     policies = {p.stem: torch.load(p, weights_only=False) for p in sorted((out / "checkpoints").glob("*.pt"))}
-    again = evaluate(model, policies, num_rollouts=2, horizon=20, seed=0, progress=False)
+    again = evaluate(model, policies, num_rollouts=2, max_steps=20, seed=0, progress=False)
     for name in names:
         assert again[name].value == pytest.approx(results["estimates"][name]["value"], rel=1e-5, abs=1e-4)
 

@@ -118,7 +118,7 @@ def test_env_rollout_ope_driver_and_planner_agree(sample, termination):
     gamma = 0.9
     disc, undisc, lengths = discounted_return(via_env["next", "reward"].squeeze(-1), gamma,
                                               via_env["next", "done"].squeeze(-1))
-    est = evaluate(env, {"replay": policy}, num_rollouts=N, horizon=T, gamma=gamma, seed=3,
+    est = evaluate(env, {"replay": policy}, num_rollouts=N, max_steps=T, gamma=gamma, seed=3,
                    progress=False)["replay"]
     assert est.returns == pytest.approx(disc.tolist(), abs=1e-5)
     assert est.lengths == lengths.tolist()

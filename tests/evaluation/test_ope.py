@@ -51,7 +51,7 @@ def constant_policy(value):
 
 def test_constant_reward_gives_discounted_sum():
     gamma, c, horizon = 0.9, 2.0, 30
-    est = evaluate(known_model(c), {"a": constant_policy(0.1)}, num_rollouts=5, horizon=horizon,
+    est = evaluate(known_model(c), {"a": constant_policy(0.1)}, num_rollouts=5, max_steps=horizon,
                    gamma=gamma, initial_observations=starts(), termination="none", progress=False)
     e = est["a"]
     expected = c * (1 - gamma ** horizon) / (1 - gamma)
@@ -67,7 +67,7 @@ def test_termination_rule_masks_rewards():
     # height 1.25 falls by 0.1 per step: Hopper's rule (height <= 0.7) fires on the 6th step
     gamma, c = 0.5, 1.0
     model = known_model(c, height_step=-0.1)
-    est = evaluate(model, {"p": constant_policy(0.0)}, num_rollouts=3, horizon=50, gamma=gamma,
+    est = evaluate(model, {"p": constant_policy(0.0)}, num_rollouts=3, max_steps=50, gamma=gamma,
                    initial_observations=starts(), env_id="Hopper-v5", progress=False)["p"]
     assert est.lengths == [6, 6, 6]
     assert est.value == pytest.approx(sum(gamma ** t for t in range(6)), rel=1e-5)
@@ -77,7 +77,7 @@ def test_termination_rule_masks_rewards():
 def test_env_input_truncation_and_rollout_returns_agree_with_env_rollout():
     model = known_model(1.0)
     env = PCMEnv(model, starts(), termination="none", max_steps=7)
-    est = evaluate(env, {"p": constant_policy(0.2)}, num_rollouts=4, horizon=20, gamma=0.9,
+    est = evaluate(env, {"p": constant_policy(0.2)}, num_rollouts=4, max_steps=20, gamma=0.9,
                    progress=False)["p"]
     assert est.lengths == [7] * 4
     traj = env.rollout(20, constant_policy(0.2), tensordict=env.reset(batch_size=4),
@@ -94,7 +94,7 @@ def test_seeded_reproducibility_and_policy_batching():
         delta_std=torch.full((OBS,), 0.05), reward_mean=torch.zeros(1), reward_std=torch.ones(1)))
     pool = torch.randn(9, OBS)
     pols = {"a": constant_policy(0.5), "b": constant_policy(-0.5), "c": constant_policy(0.0)}
-    kw = dict(num_rollouts=6, horizon=15, gamma=0.95, initial_observations=pool,
+    kw = dict(num_rollouts=6, max_steps=15, gamma=0.95, initial_observations=pool,
               termination="none", sample=True, progress=False)
     one = evaluate(model, pols, seed=1, **kw)
     two = evaluate(model, pols, seed=1, **kw)
@@ -126,7 +126,7 @@ def test_nonfinite_rollouts_counted(monkeypatch):
 
     monkeypatch.setattr(model, "forward", forward)
     pool = torch.cat([starts(2, 1.0), starts(2, 3.0)])
-    est = evaluate(model, {"p": constant_policy(0.0)}, num_rollouts=4, horizon=10, gamma=1.0,
+    est = evaluate(model, {"p": constant_policy(0.0)}, num_rollouts=4, max_steps=10, gamma=1.0,
                    initial_observations=pool, termination="none", progress=False)["p"]
     assert est.num_nonfinite == 2
     assert sorted(est.lengths) == [1, 1, 10, 10]
@@ -136,8 +136,18 @@ def test_nonfinite_rollouts_counted(monkeypatch):
 def test_errors_name_the_problem():
     model = known_model()
     with pytest.raises(ValueError, match="initial_observations"):
-        evaluate(model, {"p": constant_policy(0.0)}, horizon=3, termination="none", progress=False)
+        evaluate(model, {"p": constant_policy(0.0)}, max_steps=3, termination="none", progress=False)
     with pytest.raises(TypeError, match="mapping"):
-        evaluate(model, [constant_policy(0.0)], horizon=3, initial_observations=starts())
+        evaluate(model, [constant_policy(0.0)], max_steps=3, initial_observations=starts())
     with pytest.raises(ValueError, match="obs_dim"):
         evaluate(model, {"p": constant_policy(0.0)}, initial_observations=torch.zeros(3, 4))
+
+
+def test_horizon_is_a_deprecated_alias_of_max_steps():
+    model = known_model(1.0)
+    kw = dict(num_rollouts=2, gamma=1.0, initial_observations=starts(2, 1.0), termination="none",
+              progress=False)
+    with pytest.warns(DeprecationWarning, match="max_steps"):
+        old = evaluate(model, {"p": constant_policy(0.0)}, horizon=4, **kw)["p"]
+    new = evaluate(model, {"p": constant_policy(0.0)}, max_steps=4, **kw)["p"]
+    assert old.lengths == new.lengths == [4, 4] and old.returns == new.returns

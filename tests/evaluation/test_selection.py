@@ -29,7 +29,7 @@ def action_reward_model(monkeypatch):
 def test_ranking_order_and_values(action_reward_model):
     gamma, horizon = 0.9, 10
     pols = {"low": constant_policy(-0.5), "high": constant_policy(0.5), "mid": constant_policy(0.1)}
-    res = select(action_reward_model, pols, num_rollouts=3, horizon=horizon, gamma=gamma,
+    res = select(action_reward_model, pols, num_rollouts=3, max_steps=horizon, gamma=gamma,
                  initial_observations=starts(), termination="none", progress=False)
     assert isinstance(res, SelectionResult)
     assert res.names == ["high", "mid", "low"] and res.best == "high"
@@ -41,7 +41,7 @@ def test_ranking_order_and_values(action_reward_model):
 def test_metrics_with_true_values_and_json(action_reward_model):
     pols = {"low": constant_policy(-0.5), "high": constant_policy(0.5), "mid": constant_policy(0.1)}
     truth = {"low": 0.0, "high": 10.0, "mid": 12.0}  # model ranks high first, truth says mid
-    res = select(action_reward_model, pols, true_values=truth, num_rollouts=2, horizon=5,
+    res = select(action_reward_model, pols, true_values=truth, num_rollouts=2, max_steps=5,
                  gamma=0.99, initial_observations=starts(), termination="none", progress=False,
                  n_resamples=50)
     m = res.metrics

@@ -8,6 +8,7 @@ step for all rows), the encoder consuming each row's own imagined ``(s, a)`` his
 from __future__ import annotations
 
 import contextlib
+import warnings
 from collections.abc import Mapping
 
 import torch
@@ -85,7 +86,7 @@ def evaluate(
     model_or_env: PolicyConditionedWorldModel | PCMEnv,
     policies: Mapping,
     num_rollouts: int = 10,
-    horizon: int = 1000,
+    max_steps: int = 1000,
     gamma: float = DEFAULT_GAMMA,
     seed: int = 0,
     initial_observations=None,
@@ -97,10 +98,11 @@ def evaluate(
     exploration_type=None,
     batch_policies: bool = True,
     max_batch_size: int = 16384,
+    horizon: int | None = None,
 ) -> dict[str, ValueEstimate]:
     """Estimate each policy's value by imagined rollouts in a world model.
 
-    Every policy is rolled out ``num_rollouts`` times for up to ``horizon`` steps from the same
+    Every policy is rolled out ``num_rollouts`` times for up to ``max_steps`` steps from the same
     seeded starting observations (common random numbers, which sharpens comparisons). The value
     is the mean discounted return ``sum_t gamma^t r_t`` over rollouts, counting rewards up to and
     including each rollout's first done. Rollouts of several policies share one batched model
@@ -108,11 +110,11 @@ def evaluate(
 
     Args:
         model_or_env: a world model (a :class:`~torchrl_pcm.envs.PCMEnv` is built with
-            ``max_steps=horizon``) or a ready ``PCMEnv`` (its termination, sampling and
+            ``max_steps``) or a ready ``PCMEnv`` (its termination, sampling and
             ``max_steps`` apply).
         policies: name -> TensorDict policy module (reads ``"observation"``, writes ``"action"``).
         num_rollouts: rollouts per policy.
-        horizon: maximum steps per rollout.
+        max_steps: maximum steps per rollout (the paper's horizon, 1000).
         gamma: discount.
         seed: seeds the starts, the model's sampling noise and (inside a forked RNG, leaving the
             global state untouched) stochastic policies.
@@ -124,6 +126,7 @@ def evaluate(
         exploration_type: e.g. ``ExplorationType.DETERMINISTIC``; ``None`` keeps the caller's.
         batch_policies: run several policies in one batched rollout.
         max_batch_size: maximum rows per batched rollout.
+        horizon: deprecated name of ``max_steps``.
 
     Returns:
         ``{name: ValueEstimate}`` in the order of ``policies`` (value, stderr, bootstrap CI,
@@ -135,7 +138,7 @@ def evaluate(
         >>> model = PolicyConditionedWorldModel(WorldModelConfig(obs_dim=3, act_dim=1, hidden_size=16,
         ...     encoder_hidden_size=8, embedding_size=4, decoder_hidden_size=16))
         >>> policy = TensorDictModule(torch.nn.Linear(3, 1), ["observation"], ["action"])
-        >>> est = evaluate(model, {"linear": policy}, num_rollouts=4, horizon=20,
+        >>> est = evaluate(model, {"linear": policy}, num_rollouts=4, max_steps=20,
         ...                initial_observations=torch.zeros(5, 3), progress=False)
         >>> est["linear"].lengths, est["linear"].ci_low <= est["linear"].value <= est["linear"].ci_high
         ([20, 20, 20, 20], True)
@@ -146,11 +149,15 @@ def evaluate(
         raise TypeError(
             f"policies must be a non-empty mapping name -> policy module, got {type(policies).__name__}"
         )
-    if int(num_rollouts) < 1 or int(horizon) < 1:
-        raise ValueError(f"num_rollouts and horizon must be >= 1, got {num_rollouts}, {horizon}")
+    if horizon is not None:
+        warnings.warn("evaluate(horizon=...) is deprecated; use max_steps=...", DeprecationWarning,
+                      stacklevel=2)
+        max_steps = horizon
+    if int(num_rollouts) < 1 or int(max_steps) < 1:
+        raise ValueError(f"num_rollouts and max_steps must be >= 1, got {num_rollouts}, {max_steps}")
     if not 0.0 <= gamma <= 1.0:
         raise ValueError(f"gamma must be in [0, 1], got {gamma}")
-    num_rollouts, horizon = int(num_rollouts), int(horizon)
+    num_rollouts, max_steps = int(num_rollouts), int(max_steps)
     if isinstance(model_or_env, PCMEnv):
         env = model_or_env
         if env.batch_size != torch.Size([]):
@@ -161,7 +168,7 @@ def evaluate(
         env.set_seed(seed)
     elif isinstance(model_or_env, PolicyConditionedWorldModel):
         env = PCMEnv(model_or_env, initial_observations, env_id=env_id, termination=termination,
-                     max_steps=horizon, sample=sample, seed=seed)
+                     max_steps=max_steps, sample=sample, seed=seed)
     else:
         raise TypeError(
             "model_or_env must be a PolicyConditionedWorldModel or a PCMEnv, got "
@@ -178,7 +185,7 @@ def evaluate(
     names = [str(k) for k in policies]
     chunks = _chunks(names, num_rollouts, max_batch_size, batch_policies)
     returns: dict[str, tuple] = {}
-    bar = tqdm(total=len(chunks) * horizon, disable=not progress, desc="evaluate", unit="step")
+    bar = tqdm(total=len(chunks) * max_steps, disable=not progress, desc="evaluate", unit="step")
     explore = (set_exploration_type(exploration_type) if exploration_type is not None
                else contextlib.nullcontext())
     try:
@@ -194,8 +201,8 @@ def evaluate(
                     bar.update(1)
 
                 traj = env.lean_rollout([policies[n] for n in chunk] if len(chunk) > 1
-                                        else policies[chunk[0]], horizon, start, callback=tick)
-                bar.update(horizon - done_steps[0])
+                                        else policies[chunk[0]], max_steps, start, callback=tick)
+                bar.update(max_steps - done_steps[0])
                 disc, undisc, lengths, bad = rollout_returns(traj, gamma)
                 for i, name in enumerate(chunk):
                     s = slice(i * num_rollouts, (i + 1) * num_rollouts)

@@ -126,7 +126,7 @@ def select(
         k: ``k`` (or several) for regret@k.
         n_resamples: bootstrap resamples (over policies) for the metrics' std.
         **evaluate_kwargs: passed to :func:`~torchrl_pcm.evaluation.evaluate` (``num_rollouts``,
-            ``horizon``, ``gamma``, ``seed``, ``initial_observations``, ``env_id``, ...).
+            ``max_steps``, ``gamma``, ``seed``, ``initial_observations``, ``env_id``, ...).
 
     Returns:
         A :class:`SelectionResult`.
@@ -140,7 +140,7 @@ def select(
         >>> candidates = {f"lin{i}": TensorDictModule(torch.nn.Linear(3, 1), ["observation"], ["action"])
         ...               for i in range(3)}
         >>> res = select(model, candidates, true_values={"lin0": 0.0, "lin1": 5.0, "lin2": 10.0},
-        ...              initial_observations=torch.zeros(5, 3), num_rollouts=2, horizon=10,
+        ...              initial_observations=torch.zeros(5, 3), num_rollouts=2, max_steps=10,
         ...              progress=False)
         >>> sorted(res.names) == sorted(candidates), 0.0 <= res.metrics["regret@1"] <= 1.0
         (True, True)
