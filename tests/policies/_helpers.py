@@ -66,3 +66,40 @@ def write_policy(directory: Path, name: str = "p", obs_dim: int = 4, act_dim: in
     np.savez(directory / f"{name}.npz", **arrays)
     (directory / f"{name}.json").write_text(json.dumps(meta))
     return directory / f"{name}.json"
+
+
+def reference_values(readme: Path) -> dict[tuple[str, str], dict[str, tuple[float, float]]]:
+    """The reference tables of a shared README, ``{(first cell, second cell): {"undiscounted":
+    (mean, spread), "discounted": (mean, spread)}}``, read from rows ``| a | b | M ± S | M ± S |``.
+    A spread is at least half a unit of the mean's last printed digit (``421 ± 0`` is 421 +- 0.5)."""
+    import re
+
+    num = r"(-?[\d.]+)\s*±\s*([\d.]+)"
+    row = re.compile(rf"^\|\s*`?([^|`]+?)`?\s*\|\s*([^|]+?)\s*\|\s*{num}\s*\|\s*{num}\s*\|\s*$")
+    out = {}
+    for line in Path(readme).read_text().splitlines():
+        m = row.match(line.strip())
+        if m:
+            a, b, u, us, d, ds = m.groups()
+            out[(a, b)] = {"undiscounted": (float(u), _spread(u, us)), "discounted": (float(d), _spread(d, ds))}
+    return out
+
+
+def _spread(mean: str, spread: str) -> float:
+    decimals = len(mean.split(".")[1]) if "." in mean else 0
+    return max(float(spread), 0.5 * 10.0 ** -decimals)
+
+
+def assert_agrees(values, reference: tuple[float, float], what: str) -> None:
+    """The mean of ``values`` (independent episodes) agrees with a README reference ``(mean, spread)``.
+
+    The READMEs' spreads are standard errors of their 10-episode means (checked: the Swimmer ppo
+    episodes with reset seeds 0..9 give 55.01 +- 0.21, the README's 55.0 +- 0.2), so two
+    independent estimates agree when they differ by less than 3 combined standard errors.
+    """
+    values = np.asarray(values, dtype=np.float64)
+    mean = values.mean()
+    se = values.std(ddof=1) / np.sqrt(len(values)) if len(values) > 1 else 0.0
+    ref, ref_se = reference
+    tol = 3.0 * float(np.hypot(ref_se, se))
+    assert abs(mean - ref) <= tol, f"{what}: {mean:.3f} +- {se:.3f} vs reference {ref} +- {ref_se} (tolerance {tol:.3f})"

@@ -36,13 +36,27 @@ def _train(algo_cls, env, **kw):
 
 @pytest.fixture(scope="module")
 def saved(tmp_path_factory):
-    from stable_baselines3 import PPO, SAC, TD3
+    from sb3_contrib import ARS, TQC, TRPO
+    from stable_baselines3 import A2C, DDPG, PPO, SAC, TD3
 
     d = tmp_path_factory.mktemp("sb3")
     out = {}
     out["PPO"] = _train(PPO, "Pendulum-v1", n_steps=64, batch_size=32, n_epochs=1)
     out["SAC"] = _train(SAC, "Pendulum-v1", learning_starts=16, batch_size=16)
     out["TD3"] = _train(TD3, "Pendulum-v1", learning_starts=16, batch_size=16)
+    out["A2C"] = _train(A2C, "Pendulum-v1", n_steps=8)
+    out["DDPG"] = _train(DDPG, "Pendulum-v1", learning_starts=16, batch_size=16)
+    out["TQC"] = _train(TQC, "Pendulum-v1", learning_starts=16, batch_size=16)
+    out["TRPO"] = _train(TRPO, "Pendulum-v1", n_steps=64, batch_size=32)
+    out["ARS"] = _train(ARS, "Pendulum-v1", n_delta=2)
+    # gSDE variants: SAC's mean goes through Hardtanh(clip_mean); PPO with a squashed output
+    out["SAC_sde"] = SAC("MlpPolicy", "Pendulum-v1", seed=0, device="cpu", use_sde=True, learning_starts=16,
+                         batch_size=16, policy_kwargs={"net_arch": [16], "clip_mean": 0.5})
+    out["SAC_sde"].learn(64)
+    out["PPO_squash"] = PPO("MlpPolicy", "Pendulum-v1", seed=0, device="cpu", use_sde=True, n_steps=64,
+                            batch_size=32, n_epochs=1, policy_kwargs={"net_arch": [16], "squash_output": True,
+                                                                       "activation_fn": torch.nn.ELU})
+    out["PPO_squash"].learn(64)
     paths = {}
     for k, m in out.items():
         paths[k] = d / f"{k.lower()}_pendulum.zip"
@@ -56,11 +70,12 @@ def saved(tmp_path_factory):
     return out, paths, venv, d
 
 
-@pytest.mark.parametrize("algo", ["PPO", "SAC", "TD3"])
+@pytest.mark.parametrize("algo", ["PPO", "SAC", "TD3", "A2C", "DDPG", "TQC", "TRPO", "ARS", "SAC_sde", "PPO_squash"])
 def test_actions_match_predict(saved, algo):
     models, paths, _, _ = saved
     policy = load_sb3(paths[algo])
-    assert policy.algo == algo  # inferred from the file
+    # inferred from the file (DDPG saves TD3's policy and is read as TD3: the same network)
+    assert policy.algo == {"DDPG": "TD3"}.get(algo, algo.split("_")[0])
     assert policy.in_keys == ["observation"] and policy.out_keys == ["action"]
     model = type(models[algo]).load(paths[algo], device="cpu")
     obs = _obs(256, 3)
@@ -113,9 +128,32 @@ def test_errors(saved, tmp_path, monkeypatch):
         load_sb3(bad)
     with pytest.raises(ValueError, match="unknown SB3 algorithm 'XYZ'"):
         load_sb3(paths["PPO"], algo="xyz")
+    with pytest.raises(ValueError, match="unsupported activation_fn"):
+        load_sb3(_edit_data(paths["PPO"], tmp_path, policy_kwargs={
+            ":type:": "<class 'dict'>", ":serialized:": "", "activation_fn": "<class 'my.Custom'>"}))
+    with pytest.raises(ValueError, match="only Box spaces are supported"):
+        load_sb3(_edit_data(paths["PPO"], tmp_path, action_space={":type:": "<class 'gymnasium.spaces.discrete.Discrete'>"}))
+    # SB3 is not needed to load (nor imported)
     monkeypatch.setitem(sys.modules, "stable_baselines3", None)
-    with pytest.raises(ImportError, match=r"pip install torchrl-pcm\[sb3\]"):
-        load_sb3(paths["PPO"])
+    monkeypatch.setitem(sys.modules, "sb3_contrib", None)
+    assert load_sb3(paths["PPO"]).act_dim == 1
+
+
+def _edit_data(path, tmp_path, **entries):
+    """A copy of an SB3 zip whose 'data' JSON has some entries replaced."""
+    import json
+    import zipfile
+
+    out = tmp_path / f"edited_{len(list(tmp_path.iterdir()))}.zip"
+    with zipfile.ZipFile(path) as src, zipfile.ZipFile(out, "w") as dst:
+        for item in src.namelist():
+            raw = src.read(item)
+            if item == "data":
+                data = json.loads(raw)
+                data.update(entries)
+                raw = json.dumps(data).encode()
+            dst.writestr(item, raw)
+    return out
 
 
 def test_sb3_not_imported_by_package():

@@ -8,7 +8,7 @@ import torch
 from torchrl_pcm.policies import load_policy
 from torchrl_pcm.policies.time_feature import append_time_feature
 
-from ._helpers import numpy_policy
+from ._helpers import assert_agrees, numpy_policy, reference_values
 
 try:
     from torchrl_pcm.evaluation.true_value import true_value
@@ -55,31 +55,29 @@ def test_swimmer_in_torchrl_env_with_step_counter(swimmer):
 
 
 def test_swimmer_collect_and_true_value_match_reference(swimmer):
-    """The shared README's reference for Swimmer-v5 ppo (reset seeds 0..9, gamma 0.995):
-    270 +- 2 undiscounted, 55.0 +- 0.2 discounted.
+    """The zoo README's reference for Swimmer-v5 ppo (time feature; 10 episodes, reset seeds
+    0..9, gamma 0.995).
 
-    ``collect(seed=0)`` resets episode k with seed k, i.e. exactly the README's episodes: its
-    returns reproduce the reference within the stated spread, and every recorded action equals
-    the numpy reference at that step. Five envs for ten episodes, so every env slot is reset
-    mid-run and its step count must restart. ``true_value`` runs ten other episodes: its value
-    agrees with the reference within the reference's spread plus twice its own standard error.
+    ``collect(seed=0)`` resets episode k with seed k, i.e. the README's own episodes: every
+    recorded action equals the numpy reference at that step, and the returns agree with the
+    reference. Five envs for ten episodes, so every env slot is reset mid-run and its step count
+    must restart. ``true_value`` runs ten other episodes; its values agree as well.
     """
     from torchrl_pcm.data import collect
 
-    ref_disc, ref_disc_spread, ref_undisc, ref_undisc_spread = 55.0, 0.2, 270.0, 2.0
+    ref = reference_values(swimmer.parents[1] / "README.md")[("Swimmer-v5", "ppo (time feature)")]
     policy = load_policy(swimmer)
     data = collect("Swimmer-v5", {"ppo": policy}, 10, max_steps=1000, seed=0, progress=False, num_envs=5)
     episode = data["episode"].numpy()
     assert np.array_equal(np.bincount(episode), [1000] * 10)
     t = np.concatenate([np.arange(n) for n in np.bincount(episode)])  # rows are in step order
-    ref, _ = numpy_policy(swimmer)
-    assert np.abs(data["action"].numpy() - ref(data["observation"].numpy(), t)).max() < 1e-5
+    numpy_ref, _ = numpy_policy(swimmer)
+    assert np.abs(data["action"].numpy() - numpy_ref(data["observation"].numpy(), t)).max() < 1e-5
     reward = data["next", "reward"].squeeze(-1).double().numpy()
-    disc = np.bincount(episode, weights=reward * 0.995 ** t)
-    undisc = np.bincount(episode, weights=reward)
-    assert abs(disc.mean() - ref_disc) <= ref_disc_spread, disc.mean()
-    assert abs(undisc.mean() - ref_undisc) <= ref_undisc_spread, undisc.mean()
+    assert_agrees(np.bincount(episode, weights=reward * 0.995 ** t), ref["discounted"], "collect, discounted")
+    assert_agrees(np.bincount(episode, weights=reward), ref["undiscounted"], "collect, undiscounted")
 
     est = true_value("Swimmer-v5", policy, 10, gamma=0.995, max_steps=1000, seed=0, num_envs=5)
     assert est.lengths == [1000] * 10
-    assert abs(est.value - ref_disc) <= ref_disc_spread + 2 * est.stderr, (est.value, est.stderr)
+    assert_agrees(est.returns, ref["discounted"], "true_value, discounted")
+    assert_agrees(est.undiscounted_returns, ref["undiscounted"], "true_value, undiscounted")

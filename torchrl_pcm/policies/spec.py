@@ -26,7 +26,10 @@ Policy spec: SOURCE[+PERTURBATION[+...]][@NAME]
     PATH.pt | PATH.pth     a torch.save(module) file: a TensorDictModuleBase, or an nn.Module
                            mapping observation -> action (loaded with weights_only=False: only
                            load files you trust)
-    sb3:PATH.zip[:VECNORMALIZE.pkl]   a Stable-Baselines3 / RL-Zoo checkpoint (needs torchrl-pcm[sb3])
+    sb3:PATH.zip[:VECNORMALIZE.pkl]   a Stable-Baselines3 checkpoint
+    sb3:DIR                an RL-Zoo run folder ALGO/ENV_N: its config.yml's normalize and
+                           TimeFeatureWrapper are applied. SB3 files are read without running
+                           code from them (no cloudpickle; stable-baselines3 is not needed)
   PERTURBATION (applied left to right):
     gauss=SIGMA[,seed=S]   Gaussian action noise, clipped to the action bounds
     eps=EPSILON[,seed=S]   with probability EPSILON a uniform random action
@@ -148,13 +151,10 @@ def _source(source: str, env_id: str, spec: str):
     if source.startswith("sb3:"):
         from .sb3 import load_sb3
 
-        rest = source[len("sb3:"):]
+        rest = os.path.expanduser(source[len("sb3:"):])
         zip_part, sep, vec = rest.partition(".zip:")
-        if sep:
-            zip_path, vec_path = zip_part + ".zip", vec
-        else:
-            zip_path, vec_path = rest, None
-        return load_sb3(zip_path, vec_path or None), Path(zip_path).stem
+        module = load_sb3(zip_part + ".zip", vec or None) if sep else load_sb3(rest)
+        return module, module.name
     path = Path(os.path.expanduser(source))
     if path.suffix in (".pt", ".pth"):
         return _load_torch(path), path.stem
@@ -162,7 +162,7 @@ def _source(source: str, env_id: str, spec: str):
     if not json_path.is_file():
         raise FileNotFoundError(
             f"policy spec {spec!r}: policy file not found: {json_path} (SOURCE must be an "
-            f"mlp-policy/1 path, builtin:NAME, random, zero, a .pt/.pth file or sb3:PATH.zip)"
+            f"mlp-policy/1 path, builtin:NAME, random, zero, a .pt/.pth file, sb3:PATH.zip or sb3:DIR)"
         )
     return load_policy(json_path), json_path.stem
 
