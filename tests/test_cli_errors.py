@@ -229,8 +229,8 @@ def test_model_files_follow_the_umask(dataset_dir, tmp_path):
     assert out.stat().st_mode & 0o777 == 0o640
 
 
-@pytest.mark.xfail(strict=True, reason="TrajectoryDataset.save builds the directory with tempfile.mkdtemp "
-                                       "(mode 0700); chmod it to 0o777 & ~umask before the rename")
+@pytest.mark.xfail(strict=True, reason="TrajectoryDataset.save (data/storage.py) builds the directory with "
+                                       "tempfile.mkdtemp (mode 0700); chmod it to 0o777 & ~umask before the rename")
 def test_dataset_directories_follow_the_umask(tmp_path):
     old = os.umask(0o027)
     try:
