@@ -305,19 +305,32 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
         """
         obs, action = tensordict.get("observation"), tensordict.get("action")
         state = tensordict.get("pcm").select("hidden", "embedding") if self.policy_conditioned else None
+        next_obs, reward, next_state, termination_prob = self.predict_step(
+            obs, action, state, sample=sample, generator=generator)
+        tensordict.set(("next", "observation"), next_obs)
+        tensordict.set(("next", "reward"), reward)
+        if next_state is not None:
+            tensordict.set(("next", "pcm"), next_state)
+        if termination_prob is not None:
+            tensordict.set(("next", *TERMINATION_PROB), termination_prob)
+        return tensordict
+
+    def predict_step(self, obs, action, state=None, sample: bool = False,
+                     generator: torch.Generator | None = None):
+        """:meth:`forward` on tensors: ``(next_obs, reward, next_state, termination_prob)``.
+
+        ``state`` and ``next_state`` are encoder-state TensorDicts (``None`` for PAM);
+        ``termination_prob`` is ``None`` without a termination head.
+        """
         pred = self.predict(obs, action, None if state is None else state.get("embedding"))
         loc = pred.loc
         if sample:
             noise = torch.randn(loc.shape, generator=generator, device=loc.device, dtype=loc.dtype)
             loc = loc + noise * (0.5 * pred.logvar).exp()
-        tensordict.set(("next", "observation"),
-                       obs + loc[..., : self.obs_dim] * self.delta_std + self.delta_mean)
-        tensordict.set(("next", "reward"), loc[..., self.obs_dim:] * self.reward_std + self.reward_mean)
-        if state is not None:
-            tensordict.set(("next", "pcm"), self.advance(state, obs, action))
-        if pred.termination_logit is not None:
-            tensordict.set(("next", *TERMINATION_PROB), torch.sigmoid(pred.termination_logit))
-        return tensordict
+        next_obs = obs + loc[..., : self.obs_dim] * self.delta_std + self.delta_mean
+        reward = loc[..., self.obs_dim:] * self.reward_std + self.reward_mean
+        term = None if pred.termination_logit is None else torch.sigmoid(pred.termination_logit)
+        return next_obs, reward, self.advance(state, obs, action), term
 
     # ------------------------------------------------------------------ persistence
     def checkpoint_dict(self) -> dict:

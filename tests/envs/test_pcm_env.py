@@ -206,14 +206,13 @@ def test_collector_into_replay_buffer():
 
 def _action_reward(model, monkeypatch, fn):
     """Replace the model's reward by ``fn(action)`` (known optimum for planners/ranking)."""
-    original = model.forward
+    original = model.predict_step
 
-    def forward(td, *args, **kwargs):
-        out = original(td, *args, **kwargs)
-        out["next", "reward"] = fn(td["action"])
-        return out
+    def predict_step(obs, action, *args, **kwargs):
+        next_obs, _, state, term = original(obs, action, *args, **kwargs)
+        return next_obs, fn(action), state, term
 
-    monkeypatch.setattr(model, "forward", forward)
+    monkeypatch.setattr(model, "predict_step", predict_step)
 
 
 def test_cem_and_mppi_plan_on_pcm_env(monkeypatch):
@@ -279,18 +278,18 @@ def test_termination_modes_errors_and_model_head():
 
 def test_nonfinite_prediction_terminates_and_is_not_propagated(monkeypatch):
     model = tiny_model()
-    original = model.forward
+    original = model.predict_step
     calls = {"n": 0}
 
-    def forward(td, *args, **kwargs):
-        out = original(td, *args, **kwargs)
+    def predict_step(*args, **kwargs):
+        next_obs, reward, state, term = original(*args, **kwargs)
         calls["n"] += 1
         if calls["n"] == 3:  # third step: row 1 gets NaN, row 2 gets inf reward
-            out["next", "observation"][1, 4] = float("nan")
-            out["next", "reward"][2] = float("inf")
-        return out
+            next_obs[1, 4] = float("nan")
+            reward[2] = float("inf")
+        return next_obs, reward, state, term
 
-    monkeypatch.setattr(model, "forward", forward)
+    monkeypatch.setattr(model, "predict_step", predict_step)
     env = PCMEnv(model, hopper_starts(), termination="none", max_steps=100)
     traj = env.lean_rollout(linear_policy(), 6, batch_size=4)
     flag = traj[("next", *NONFINITE_KEY)].squeeze(-1)

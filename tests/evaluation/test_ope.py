@@ -115,16 +115,15 @@ def test_seeded_reproducibility_and_policy_batching():
 
 def test_nonfinite_rollouts_counted(monkeypatch):
     model = known_model(1.0)
-    original = model.forward
+    original = model.predict_step
 
-    def forward(td, *args, **kwargs):
-        out = original(td, *args, **kwargs)
-        next_obs = out["next", "observation"].clone()
-        next_obs[td["observation"][..., 0] > 2.0] = float("nan")  # rows starting high blow up
-        out["next", "observation"] = next_obs
-        return out
+    def predict_step(obs, *args, **kwargs):
+        next_obs, reward, state, term = original(obs, *args, **kwargs)
+        next_obs = next_obs.clone()
+        next_obs[obs[..., 0] > 2.0] = float("nan")  # rows starting high blow up
+        return next_obs, reward, state, term
 
-    monkeypatch.setattr(model, "forward", forward)
+    monkeypatch.setattr(model, "predict_step", predict_step)
     pool = torch.cat([starts(2, 1.0), starts(2, 3.0)])
     est = evaluate(model, {"p": constant_policy(0.0)}, num_rollouts=4, max_steps=10, gamma=1.0,
                    initial_observations=pool, termination="none", progress=False)["p"]

@@ -15,14 +15,13 @@ from torchrl_pcm.evaluation import SelectionResult, ValueEstimate, select
 def action_reward_model(monkeypatch):
     """Reward = sum of the action: a constant policy a gets sum_t gamma^t * 3a."""
     model = known_model(0.0)
-    original = model.forward
+    original = model.predict_step
 
-    def forward(td, *args, **kwargs):
-        out = original(td, *args, **kwargs)
-        out["next", "reward"] = td["action"].sum(-1, keepdim=True)
-        return out
+    def predict_step(obs, action, *args, **kwargs):
+        next_obs, _, state, term = original(obs, action, *args, **kwargs)
+        return next_obs, action.sum(-1, keepdim=True), state, term
 
-    monkeypatch.setattr(model, "forward", forward)
+    monkeypatch.setattr(model, "predict_step", predict_step)
     return model
 
 

@@ -20,25 +20,24 @@ def tiny_pcm(policy_conditioned=True):
 
 
 class Recorder:
-    """Wraps ``model.advance`` and the model's forward (every imagined step calls it); real
+    """Wraps ``model.advance`` and ``model.predict_step`` (every imagined step calls it); real
     advances have batch ``[B]`` (2-D obs), imagined ones ``[B, K]``."""
 
     def __init__(self, model, monkeypatch):
         self.real, self.imagined_first = [], []
-        advance, forward = model.advance, model.forward
+        advance, predict_step = model.advance, model.predict_step
 
         def rec_advance(state, obs, action):
             if obs.dim() == 2:
                 self.real.append((obs.clone(), action.clone(), state))
             return advance(state, obs, action)
 
-        def rec_forward(td, *args, **kwargs):
-            state = td.get("pcm", None)
-            self.imagined_first.append((td["observation"].clone(), None if state is None else state.clone()))
-            return forward(td, *args, **kwargs)
+        def rec_predict_step(obs, action, state, *args, **kwargs):
+            self.imagined_first.append((obs.clone(), None if state is None else state.clone()))
+            return predict_step(obs, action, state, *args, **kwargs)
 
         monkeypatch.setattr(model, "advance", rec_advance)
-        monkeypatch.setattr(model, "forward", rec_forward)
+        monkeypatch.setattr(model, "predict_step", rec_predict_step)
 
 
 def expected_state(model, obs_seq, act_seq):

@@ -310,7 +310,6 @@ class PCMEnv(ModelBasedEnvBase):
         batch_size=None,
         break_when_all_done: bool = True,
         keep_hidden: bool = False,
-        record_keys: Sequence | None = None,
         callback: Callable[[int], None] | None = None,
     ) -> TensorDict:
         """A whole batched rollout that calls the env's one step in a plain loop (no ``EnvBase.step``).
@@ -334,8 +333,6 @@ class PCMEnv(ModelBasedEnvBase):
             batch_size: rows to reset when ``tensordict`` is not given.
             break_when_all_done: stop early once every row is done (the result is shorter).
             keep_hidden: also keep the encoder state of every step (memory: ``B*T*layers*H``).
-            record_keys: keep only these keys of each step (e.g. ``[("next", "reward"),
-                ("next", "done")]`` when only returns matter, as in planning).
             callback: called with the step index after each step (progress bars).
 
         Returns:
@@ -390,9 +387,7 @@ class PCMEnv(ModelBasedEnvBase):
             td = nxt.clone(recurse=False)
             del td["reward"]
             record.set("next", nxt)
-            if record_keys is not None:
-                record = record.select(*record_keys)
-            elif not keep_hidden and self.model.policy_conditioned:
+            if not keep_hidden and self.model.policy_conditioned:
                 for key in _ENCODER_KEYS:  # in place: these tensordicts are ours
                     del record[key]
                     del nxt[key]

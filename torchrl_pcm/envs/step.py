@@ -27,7 +27,6 @@ from torchrl_pcm.keys import (
     NONFINITE,
     OBSERVATION,
     STEP_COUNT,
-    TERMINATION_PROB,
 )
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
@@ -169,42 +168,57 @@ class ImaginedStep(TensorDictModuleBase):
         return out
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        m = self.model
-        obs = tensordict.get(OBSERVATION)
-        batch = obs.shape[:-1]
+        state = tensordict.get("pcm").select("hidden", "embedding") if self.model.policy_conditioned else None
+        action, nxt, next_state = self.transition(
+            tensordict.get(OBSERVATION), tensordict.get(ACTION), state, tensordict.get(STEP_COUNT, None))
         # the executed action is the clamped one (the input is a copy the caller owns)
-        tensordict.set(ACTION, torch.clamp(tensordict.get(ACTION), m.action_low, m.action_high))
-        state = tensordict.get("pcm").select("hidden", "embedding") if m.policy_conditioned else None
-        pred = m(tensordict, sample=self.sample, generator=self.generator).pop("next")
-        next_obs, reward = pred.get(OBSERVATION), pred.get("reward")
+        tensordict.set(ACTION, action)
+        pcm = {"nonfinite": nxt.pop("nonfinite")}
+        if next_state is not None:
+            pcm.update(hidden=next_state.get("hidden"), embedding=next_state.get("embedding"))
+        tensordict.update({**nxt, IS_INIT: torch.zeros_like(nxt["done"]), "pcm": pcm})
+        return tensordict
+
+    def transition(self, obs: torch.Tensor, action: torch.Tensor, state: TensorDictBase | None,
+                   step_count: torch.Tensor | None):
+        """The step's rules on tensors (what :meth:`forward` wraps; the planner calls it directly).
+
+        Args:
+            obs, action: ``[*B, obs_dim]``, ``[*B, act_dim]``.
+            state: the encoder state (TensorDict with ``hidden``/``embedding``; ``None`` for PAM).
+            step_count: int64 ``[*B, 1]`` steps since reset (``None``: 0).
+
+        Returns:
+            ``(executed action, next, next_state)`` with ``next`` a dict of ``[*B, ...]`` tensors
+            ``observation``, ``reward``, ``terminated``, ``truncated``, ``done``, ``step_count``,
+            ``nonfinite``.
+        """
+        m = self.model
+        action = torch.clamp(action, m.action_low, m.action_high)
+        next_obs, reward, next_state, term_prob = m.predict_step(
+            obs, action, state, sample=self.sample, generator=self.generator)
         # a row sum is non-finite iff some entry is NaN/inf (or it overflows): one cheap reduction
         check = next_obs.sum(-1, keepdim=True) + reward
-        if state is not None:
-            check = check + pred.get(EMBEDDING).sum(-1, keepdim=True)
+        if next_state is not None:
+            check = check + next_state.get("embedding").sum(-1, keepdim=True)
         finite = torch.isfinite(check)
-        next_state = pred.get("pcm").select("hidden", "embedding") if state is not None else None
         if not bool(finite.all()):  # rare: keep the last finite values, never propagate NaN/inf
             next_obs = torch.where(finite, next_obs, obs)
             reward = torch.where(finite, reward, torch.zeros_like(reward))
-            if state is not None:
+            if next_state is not None:
                 next_state = next_state.where(finite.squeeze(-1), state)
         low, high = self.observation_bounds()
         next_obs = torch.clamp(next_obs, low, high)
-        terminated = self.terminated(next_obs, pred.get(TERMINATION_PROB, None)) | ~finite
-        steps = tensordict.get(STEP_COUNT, None)
-        steps = (torch.zeros((*batch, 1), dtype=torch.int64, device=obs.device) if steps is None
-                 else steps) + 1
+        terminated = self.terminated(next_obs, term_prob) | ~finite
+        if step_count is None:
+            step_count = torch.zeros((*obs.shape[:-1], 1), dtype=torch.int64, device=obs.device)
+        step_count = step_count + 1
         truncated = (torch.zeros_like(terminated) if self.max_steps is None
-                     else steps >= self.max_steps)
-        pcm = {"nonfinite": ~finite}
-        if next_state is not None:
-            pcm.update(hidden=next_state.get("hidden"), embedding=next_state.get("embedding"))
-        tensordict.update({
-            OBSERVATION: next_obs, "reward": reward, "terminated": terminated,
-            "truncated": truncated, "done": terminated | truncated, STEP_COUNT: steps,
-            IS_INIT: torch.zeros_like(terminated), "pcm": pcm,
-        })
-        return tensordict
+                     else step_count >= self.max_steps)
+        nxt = {OBSERVATION: next_obs, "reward": reward, "terminated": terminated,
+               "truncated": truncated, "done": terminated | truncated, STEP_COUNT: step_count,
+               "nonfinite": ~finite}
+        return action, nxt, next_state
 
     def reset_state(self, observation: torch.Tensor, state: TensorDictBase | None = None,
                     step_count: torch.Tensor | None = None) -> TensorDict:
@@ -226,6 +240,26 @@ class ImaginedStep(TensorDictModuleBase):
             OBSERVATION: observation, STEP_COUNT: step_count, IS_INIT: ~false, "pcm": pcm,
             "done": false, "terminated": false.clone(), "truncated": false.clone(),
         }, batch_size=batch, device=dev)
+
+    @torch.no_grad()
+    def plan_returns(self, start: TensorDictBase, actions: torch.Tensor) -> torch.Tensor:
+        """Undiscounted returns ``[*B]`` of action sequences ``[*B, H, act_dim]`` from ``start``.
+
+        The planner's driver: :meth:`transition` ``H`` times on tensors, rewards counted up to and
+        including each row's first done. It carries only what the step returns (observation,
+        encoder state, step count), so it scores exactly what ``PCMEnv`` rolls out, without
+        TensorDict bookkeeping per step (the test suite checks the two agree).
+        """
+        obs, steps = start.get(OBSERVATION), start.get(STEP_COUNT, None)
+        state = start.get("pcm").select("hidden", "embedding") if self.model.policy_conditioned else None
+        alive = torch.ones(obs.shape[:-1], dtype=torch.bool, device=obs.device)
+        total = torch.zeros(obs.shape[:-1], dtype=torch.float64, device=obs.device)
+        for t in range(actions.shape[-2]):
+            _, nxt, state = self.transition(obs, actions[..., t, :], state, steps)
+            total = total + torch.where(alive, nxt["reward"][..., 0].double(), 0.0)
+            alive = alive & ~nxt["done"][..., 0]
+            obs, steps = nxt[OBSERVATION], nxt[STEP_COUNT]
+        return total
 
     @torch.no_grad()
     def observe(self, state: TensorDictBase | None, obs: torch.Tensor, action: torch.Tensor):

@@ -24,7 +24,6 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from torchrl_pcm.evaluation.returns import discounted_return
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
 __all__ = ["MujocoDynamics", "PlanningDynamics", "WorldModelDynamics", "as_dynamics"]
@@ -67,10 +66,12 @@ class PlanningDynamics:
 class WorldModelDynamics(PlanningDynamics):
     """A learned PCM/PAM as a planning model: candidates are scored by the env's one step.
 
-    ``rollout`` expands the start to ``[B, K]`` and runs :meth:`PCMEnv.lean_rollout
-    <torchrl_pcm.envs.PCMEnv.lean_rollout>` with the candidate actions, so planning sees exactly
-    the model OPE sees (the same clamps, non-finite guard and termination), and returns the
-    undiscounted reward sum up to and including each candidate's first termination. For a PCM
+    ``rollout`` expands the start to ``[B, K]`` and scores the candidate actions with the env's
+    own step (:meth:`ImaginedStep.plan_returns <torchrl_pcm.envs.ImaginedStep.plan_returns>`),
+    so planning sees exactly the model OPE sees (the same clamps, non-finite guard and
+    termination): the undiscounted reward sum up to and including each candidate's first done.
+    ``imagine`` returns the whole trajectories through :meth:`PCMEnv.lean_rollout
+    <torchrl_pcm.envs.PCMEnv.lean_rollout>`. For a PCM
     every candidate starts from the *real* trajectory's encoder state (a view, not a copy) and
     its encoder then consumes its own imagined ``(s, a)``; ``observe`` advances the real state
     with :meth:`ImaginedStep.observe <torchrl_pcm.envs.ImaginedStep.observe>`.
@@ -122,21 +123,22 @@ class WorldModelDynamics(PlanningDynamics):
     def initial(self, obs, history):
         return self.env.step_module.reset_state(obs.to(self.env.device, torch.float32), history)
 
-    def imagine(self, plan_state, actions: torch.Tensor, record_keys=None):
-        """The imagined trajectories ``[B, K, H]`` of candidate actions ``[B, K, H, act_dim]``."""
+    def _start(self, plan_state, actions: torch.Tensor):
         B = plan_state.shape[0]
         if actions.dim() != 4 or actions.shape[0] != B or actions.shape[-1] != self.act_dim:
             raise ValueError(
                 f"WorldModelDynamics: actions must be [B={B}, K, H, act_dim={self.act_dim}], "
                 f"got {tuple(actions.shape)}"
             )
-        start = plan_state.unsqueeze(1).expand(B, actions.shape[1])
-        return self.env.lean_rollout(actions=actions, tensordict=start, break_when_all_done=False)
+        return plan_state.unsqueeze(1).expand(B, actions.shape[1])
+
+    def imagine(self, plan_state, actions: torch.Tensor):
+        """The imagined trajectories ``[B, K, H]`` of candidate actions ``[B, K, H, act_dim]``."""
+        return self.env.lean_rollout(actions=actions, tensordict=self._start(plan_state, actions),
+                                     break_when_all_done=False)
 
     def rollout(self, plan_state, actions):
-        traj = self.imagine(plan_state, actions)
-        return discounted_return(traj.get(("next", "reward"))[..., 0], 1.0,
-                                 traj.get(("next", "done"))[..., 0])[0].float()
+        return self.env.step_module.plan_returns(self._start(plan_state, actions), actions).float()
 
 
 class MujocoDynamics(PlanningDynamics):
