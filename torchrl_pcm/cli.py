@@ -17,13 +17,13 @@ from pathlib import Path
 from torchrl_pcm.policies.spec import POLICY_SPEC_HELP
 
 
-def _policies(specs: list[str], env_id: str) -> dict:
+def _policies(specs: list[str], env_id: str, factory: str | None = None) -> dict:
     from torchrl_pcm.policies import make_policy
 
     policies = {}
     for spec in specs:
         try:
-            name, module = make_policy(spec, env_id)
+            name, module = make_policy(spec, env_id, factory=factory)
         except (pickle.UnpicklingError, EOFError, RuntimeError, zipfile.BadZipFile) as err:
             # torch.load of a damaged file; any other RuntimeError is not the user's to fix
             source = _spec_file(spec)
@@ -127,7 +127,7 @@ def cmd_collect(args) -> None:
     from torchrl_pcm.data import TrajectoryDataset, collect
 
     _check_output_dir(args.out, "--out", args.overwrite)
-    data = collect(args.env, _policies(args.policy, args.env), num_episodes=args.episodes,
+    data = collect(args.env, _policies(args.policy, args.env, args.policy_factory), num_episodes=args.episodes,
                    max_steps=args.max_steps, seed=args.seed, progress=not args.quiet)
     dataset = TrajectoryDataset(data)
     out = dataset.save(args.out, overwrite=args.overwrite)
@@ -140,7 +140,7 @@ def cmd_true_value(args) -> None:
     results = {
         name: true_value(args.env, policy, num_episodes=args.episodes, gamma=args.gamma,
                          max_steps=args.max_steps, seed=args.seed, name=name, progress=not args.quiet)
-        for name, policy in _policies(args.policy, args.env).items()
+        for name, policy in _policies(args.policy, args.env, args.policy_factory).items()
     }
     _print_values(results)
     _write_json(args.json, {name: r.to_dict() for name, r in results.items()})
@@ -197,7 +197,7 @@ def _model_and_policies(args):
     env_id = args.env or model.env_id
     if env_id is None:
         raise ValueError(f"{args.model} does not record its task; pass --env ENV")
-    return model, env_id, _policies(args.policy, env_id)
+    return model, env_id, _policies(args.policy, env_id, args.policy_factory)
 
 
 def _ope_kwargs(args, model, env_id) -> dict:
@@ -346,6 +346,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--env", required=True, help="gymnasium id, e.g. Hopper-v5")
     p.add_argument("--policy", action="append", required=True, metavar="SPEC",
                    help="a behaviour policy (repeat for several; syntax below)")
+    p.add_argument("--policy-factory", default=None, metavar="MODULE:FUNCTION",
+                   help="builds the module of every PATH.pt policy that holds a state_dict "
+                        "(spec syntax below; MODULE is imported: your own code)")
     p.add_argument("--episodes", type=_positive_int, default=10, help="episodes per policy")
     p.add_argument("--max-steps", type=_positive_int, default=1000, help="step limit per episode")
     p.add_argument("--seed", type=int, default=0, help="base reset seed")
@@ -355,6 +358,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("true-value", cmd_true_value, "Monte-Carlo value of policies in the real env.")
     p.add_argument("--env", required=True, help="gymnasium id, e.g. Hopper-v5")
     p.add_argument("--policy", action="append", required=True, metavar="SPEC", help="policy (repeatable)")
+    p.add_argument("--policy-factory", default=None, metavar="MODULE:FUNCTION",
+                   help="builds the module of every PATH.pt policy that holds a state_dict "
+                        "(spec syntax below; MODULE is imported: your own code)")
     p.add_argument("--episodes", type=_positive_int, default=10, help="episodes per policy")
     p.add_argument("--gamma", type=_discount, default=0.995, help="discount")
     p.add_argument("--max-steps", type=_positive_int, default=1000, help="step limit per episode")
@@ -383,6 +389,9 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--model", required=True, help="a model file from `train`")
         p.add_argument("--policy", action="append", required=True, metavar="SPEC",
                        help="a target policy (repeatable; syntax below)")
+        p.add_argument("--policy-factory", default=None, metavar="MODULE:FUNCTION",
+                       help="builds the module of every PATH.pt policy that holds a state_dict "
+                            "(spec syntax below; MODULE is imported: your own code)")
         p.add_argument("--env", default=None, help="gymnasium id (default: the one the model was trained on)")
         p.add_argument("--rollouts", type=int, default=10, help="imagined rollouts per policy")
         p.add_argument("--horizon", type=int, default=1000, help="rollout length")

@@ -105,7 +105,7 @@ def test_torch_saved_modules(tmp_path):
     assert torch.allclose(act(policy, obs), net(obs))
 
     torch.save(net.state_dict(), tmp_path / "sd.pt")
-    with pytest.raises(TypeError, match=r"sd\.pt.*state_dict"):
+    with pytest.raises(ValueError, match=r"sd\.pt holds a state_dict.*factory"):
         make_policy(str(tmp_path / "sd.pt"), ENV)
 
 

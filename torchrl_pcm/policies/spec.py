@@ -6,9 +6,7 @@ import os
 import re
 from pathlib import Path
 
-import torch
-from tensordict.nn import TensorDictModule, TensorDictModuleBase
-from torch import nn
+from tensordict.nn import TensorDictModuleBase
 
 from .builtin import builtin_policy_names, load_builtin_policy
 from .perturbations import EpsilonRandom, GaussianNoise, ParameterNoise, RandomPolicy, ZeroPolicy
@@ -23,9 +21,14 @@ Policy spec: SOURCE[+PERTURBATION[+...]][@NAME]
     builtin:NAME           a built-in policy, e.g. builtin:hopper_ars_300
     random[,seed=S]        uniform random actions in the action bounds
     zero                   the zero action
+    PATH.pt,factory=MODULE:FUNCTION
+                           a state_dict file (torch.save(module.state_dict())) loaded into the
+                           module FUNCTION builds (called with no arguments, or with env_id);
+                           the file is read with weights_only=True; MODULE is imported, so it
+                           must be code you trust (--policy-factory sets it for every PATH.pt)
     PATH.pt | PATH.pth     a torch.save(module) file: a TensorDictModuleBase, or an nn.Module
-                           mapping observation -> action (loaded with weights_only=False: only
-                           load files you trust)
+                           mapping observation -> action. Unpickling it runs code from the file
+                           (weights_only=False): TRUSTED FILES ONLY
     sb3:PATH.zip[:VECNORMALIZE.pkl]   a Stable-Baselines3 checkpoint
     sb3:DIR                an RL-Zoo run folder ALGO/ENV_N: its config.yml's normalize and
                            TimeFeatureWrapper are applied. SB3 files are read without running
@@ -36,6 +39,7 @@ Policy spec: SOURCE[+PERTURBATION[+...]][@NAME]
     param=STD[,seed=S]     Gaussian noise on the weights (once)
   @NAME                    the policy's name (default: derived from the spec, e.g. ppo+gauss=0.3)
 Examples: builtin:hopper_ars_300+gauss=0.2,seed=1   ../shared/zoo/Hopper-v5/sac+eps=0.5@sac_eps
+          sb3:../shared/sb3-zoo/ppo/Swimmer-v3_1   actor.pt,factory=my_pkg.nets:make_actor@actor
 """
 
 _PERTURBATIONS = {"gauss": "sigma", "eps": "epsilon", "param": "std"}
@@ -118,21 +122,7 @@ def _act_dim(env_id: str) -> int:
     return len(env_action_bounds(env_id)[0])
 
 
-def _load_torch(path: Path) -> TensorDictModuleBase:
-    if not path.is_file():
-        raise FileNotFoundError(f"policy file not found: {path}")
-    obj = torch.load(path, map_location="cpu", weights_only=False)
-    if isinstance(obj, TensorDictModuleBase):
-        return obj
-    if isinstance(obj, nn.Module):
-        return TensorDictModule(obj, in_keys=["observation"], out_keys=["action"])
-    raise TypeError(
-        f"{path}: expected a torch.save'd TensorDictModuleBase or nn.Module, got "
-        f"{type(obj).__name__} (a state_dict needs its architecture: save the module itself)"
-    )
-
-
-def _source(source: str, env_id: str, spec: str):
+def _source(source: str, env_id: str, spec: str, factory=None):
     """``(module, default name stem)`` for a SOURCE."""
     if source == "zero":
         return ZeroPolicy(_act_dim(env_id)), "zero"
@@ -155,9 +145,12 @@ def _source(source: str, env_id: str, spec: str):
         zip_part, sep, vec = rest.partition(".zip:")
         module = load_sb3(zip_part + ".zip", vec or None) if sep else load_sb3(rest)
         return module, module.name
-    path = Path(os.path.expanduser(source))
+    head, comma, tail = source.partition(",")
+    path = Path(os.path.expanduser(head))
     if path.suffix in (".pt", ".pth"):
-        return _load_torch(path), path.stem
+        opts = _options(tail.split(","), spec, {"factory"}) if comma else {}
+        return load_policy(path, factory=opts.get("factory") or factory, env_id=env_id), path.stem
+    path = Path(os.path.expanduser(source))
     json_path, _ = resolve_policy_paths(path)
     if not json_path.is_file():
         raise FileNotFoundError(
@@ -171,7 +164,8 @@ def _fmt(v: float) -> str:
     return f"{v:g}"
 
 
-def make_policy(spec: str, env_id: str, action_low=-1.0, action_high=1.0) -> tuple[str, TensorDictModuleBase]:
+def make_policy(spec: str, env_id: str, action_low=-1.0, action_high=1.0,
+                factory=None) -> tuple[str, TensorDictModuleBase]:
     """Build ``(name, policy module)`` from a command-line spec (see :data:`POLICY_SPEC_HELP`).
 
     Args:
@@ -179,6 +173,8 @@ def make_policy(spec: str, env_id: str, action_low=-1.0, action_high=1.0) -> tup
         env_id: gymnasium id; used for built-in policies, the action dimension of
             ``random``/``zero``, and to check that a policy with a recorded ``env_id`` matches.
         action_low, action_high: action bounds (floats or tensors) for ``random`` and the noise.
+        factory: the default factory for ``PATH.pt`` state_dict files without their own
+            ``,factory=`` (a callable or ``"package.module:function"``).
 
     Returns:
         The policy's name (``@NAME`` or derived from the spec) and a TensorDictModuleBase reading
@@ -195,7 +191,7 @@ def make_policy(spec: str, env_id: str, action_low=-1.0, action_high=1.0) -> tup
         'hopper_ars_300+gauss=0.1,seed=2'
     """
     source, perturbations, name = parse_policy_spec(spec)
-    module, stem = _source(source, env_id, spec)
+    module, stem = _source(source, env_id, spec, factory)
     if isinstance(module, tuple):  # random: needs the action dimension
         module = RandomPolicy(_act_dim(env_id), action_low, action_high, seed=module[1])
     policy_env = getattr(module, "env_id", None)

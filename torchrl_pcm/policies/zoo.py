@@ -132,13 +132,19 @@ def _require(meta: dict, key: str, where: Path):
     return meta[key]
 
 
-def load_policy(path: str | os.PathLike) -> TensorDictModule:
+def load_policy(path: str | os.PathLike, factory=None, env_id: str | None = None) -> TensorDictModule:
     """Load an ``mlp-policy/1`` policy as a ``TensorDictModule`` reading ``"observation"``
-    (and ``"step_count"`` for a policy with a time feature).
+    (and ``"step_count"`` for a policy with a time feature); ``.pt``/``.pth`` files go to
+    :func:`~torchrl_pcm.policies.torch_file.load_torch_policy`.
 
     Args:
         path: the policy's ``.json`` file (its arrays are in the ``.npz`` file beside it); the
-            ``.npz`` path or the common stem are accepted too.
+            ``.npz`` path or the common stem are accepted too. A ``.pt``/``.pth`` file is a
+            ``torch.save`` checkpoint: a ``state_dict`` (needs ``factory``) or a whole module
+            (unpickling runs code from the file: trusted files only).
+        factory: for a ``state_dict`` file, the code that builds its module: a callable or
+            ``"package.module:make_actor"``, called with no arguments or with ``env_id``.
+        env_id: passed to a factory that takes it.
 
     Returns:
         A ``tensordict.nn.TensorDictModule`` with ``in_keys=["observation"]`` (or
@@ -158,7 +164,14 @@ def load_policy(path: str | os.PathLike) -> TensorDictModule:
         >>> policy = load_policy("../shared/zoo/Hopper-v5/ppo.json")  # doctest: +SKIP
         >>> policy(TensorDict(observation=torch.zeros(4, 11), batch_size=[4]))["action"].shape  # doctest: +SKIP
         torch.Size([4, 3])
+        >>> actor = load_policy("actor.pt", factory="my_pkg.nets:make_actor")  # doctest: +SKIP
     """
+    if Path(path).suffix in (".pt", ".pth"):
+        from .torch_file import load_torch_policy
+
+        return load_torch_policy(path, factory=factory, env_id=env_id)
+    if factory is not None:
+        raise ValueError(f"{path}: factory= applies to .pt/.pth state_dict files only")
     json_path, npz_path = resolve_policy_paths(path)
     if not json_path.is_file():
         raise FileNotFoundError(f"policy file not found: {json_path} (expected an {FORMAT} .json)")
