@@ -16,7 +16,7 @@ Run (from the repository root; a few minutes on a CPU with the defaults)::
     PYTHONPATH=. python examples/select_checkpoints.py
     PYTHONPATH=. python examples/select_checkpoints.py --run-dir runs/ope-hopper   # reuse a benchmark run
 
-``--run-dir`` points at a ``benchmarks/ope_benchmark.py`` output directory: its dataset and its
+``--run-dir`` points at a ``torchrl-pcm benchmark`` output directory: its dataset and its
 seed-0 PCM/PAM models are reused instead of collecting and training new ones.
 """
 
@@ -52,7 +52,7 @@ class Args:
     """Settings (small defaults: a few minutes on 2 CPU cores)."""
 
     env_id: str = "Hopper-v5"
-    run_dir: str | None = None           # reuse an ope_benchmark run (dataset + seed-0 PCM/PAM)
+    run_dir: str | None = None           # reuse a `torchrl-pcm benchmark` run (dataset + seed-0 PCM/PAM)
     behaviour: tuple[str, ...] = ("a2c", "a2c+gauss=0.3", "sac", "sac+eps=0.5", "trpo",
                                   "trpo+gauss=0.6", "random")
     policy_dir: str = str(ZOO / "Hopper-v5")

@@ -262,13 +262,39 @@ def cmd_mpc(args) -> None:
 
 
 def cmd_quickstart(args) -> None:
-    from torchrl_pcm.pipeline import QuickstartConfig, run_quickstart
+    """``torchrl-pcm benchmark --preset quickstart`` with the quickstart's few flags."""
+    from torchrl_pcm.benchmark import preset, run_benchmark
 
     overrides = {k: v for k, v in dict(
-        out_dir=args.out, seed=args.seed, max_updates=args.max_updates,
-        episodes_per_policy=args.episodes, horizon=args.horizon,
+        out_dir=args.out, max_updates=args.max_updates, episodes_per_policy=args.episodes,
+        horizon=args.horizon,
     ).items() if v is not None}
-    run_quickstart(QuickstartConfig(progress=not args.quiet, **overrides))
+    if args.seed is not None:  # one seed for everything: the data, the training, the rollouts
+        overrides.update(data_seed=args.seed, seeds=(args.seed,))
+    run_benchmark(preset("quickstart", progress=not args.quiet, **overrides))
+
+
+def cmd_benchmark(args) -> None:
+    from torchrl_pcm.benchmark import CPU_MODEL, BenchmarkConfig, preset, run_benchmark
+
+    fields = dict(
+        env_id=args.env, policy_dir=args.policy_dir, behaviour=args.behaviour, targets=args.targets,
+        episodes_per_policy=args.episodes_per_policy, max_steps=args.max_steps, data_seed=args.data_seed,
+        true_value_episodes=args.true_value_episodes, seeds=args.seeds, methods=args.methods,
+        max_updates=args.max_updates, max_time_s=args.max_time_s, action_weight=args.action_weight,
+        rollouts=args.rollouts, horizon=args.horizon, gamma=args.gamma, fqe_steps=args.fqe_steps,
+        out_dir=args.out, reuse_dir=args.reuse,
+    )
+    # None: not given (0 and 0.0 are values, e.g. --action-weight 0)
+    overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in fields.items() if v is not None}
+    if args.preset is None and not (args.behaviour and args.targets):
+        raise ValueError("give --preset NAME, or --behaviour SPEC... and --targets SPEC...")
+    model = preset(args.preset).model if args.preset else dict(CPU_MODEL)
+    model = {} if args.paper_size else dict(model)
+    if args.embedding_size is not None:
+        model["embedding_size"] = args.embedding_size
+    overrides.update(model=model, progress=not args.quiet)
+    run_benchmark(preset(args.preset, **overrides) if args.preset else BenchmarkConfig(**overrides))
 
 
 # ---------------------------------------------------------------------------- parser
@@ -341,6 +367,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-updates", type=int, default=None, help="training budget per model (default 3000)")
     p.add_argument("--episodes", type=int, default=None, help="episodes per behaviour policy (default 10)")
     p.add_argument("--horizon", type=int, default=None, help="OPE horizon (default 1000)")
+
+    from torchrl_pcm.benchmark import METHODS, PRESETS
+
+    p = add("benchmark", cmd_benchmark,
+            "OPE accuracy on held-out target policies: PCM vs PAM vs FQE, metrics over seeds; "
+            "results.json, table.md and estimates.png (`quickstart` is the preset of that name).")
+    p.add_argument("--preset", choices=sorted(PRESETS), default=None,
+                   help="a ready configuration; the flags below override it")
+    p.add_argument("--env", default=None, help="gymnasium id (default Hopper-v5)")
+    p.add_argument("--policy-dir", default=None, help="where bare spec sources (ppo) are looked up as NAME.json")
+    p.add_argument("--behaviour", nargs="+", default=None, metavar="SPEC", help="policies that collect the data")
+    p.add_argument("--targets", nargs="+", default=None, metavar="SPEC", help="held-out policies to evaluate (>= 3)")
+    p.add_argument("--episodes-per-policy", type=_positive_int, default=None, help="dataset episodes per behaviour policy")
+    p.add_argument("--max-steps", type=_positive_int, default=None, help="step limit per episode")
+    p.add_argument("--data-seed", type=int, default=None, help="seed of the collection and the true values")
+    p.add_argument("--true-value-episodes", type=_positive_int, default=None, help="simulator episodes per target")
+    p.add_argument("--seeds", type=int, nargs="+", default=None, help="training/evaluation seeds")
+    p.add_argument("--methods", nargs="+", choices=METHODS, default=None, help="methods to compare")
+    p.add_argument("--max-updates", type=_positive_int, default=None, help="training budget per model")
+    p.add_argument("--max-time-s", type=float, default=None, help="wall-clock training budget per model")
+    p.add_argument("--action-weight", type=float, default=None, help="PCM's lambda (0 disables the decoder loss)")
+    p.add_argument("--embedding-size", type=_positive_int, default=None, help="size of z")
+    p.add_argument("--paper-size", action="store_true", help="the paper's model sizes instead of the preset's")
+    p.add_argument("--rollouts", type=_positive_int, default=None, help="imagined rollouts per target")
+    p.add_argument("--horizon", type=_positive_int, default=None, help="OPE and true-value horizon (default: --max-steps)")
+    p.add_argument("--gamma", type=_discount, default=None, help="discount")
+    p.add_argument("--fqe-steps", type=_positive_int, default=None, help="FQE gradient steps per target")
+    p.add_argument("--out", default=None, help="output directory")
+    p.add_argument("--reuse", default=None, metavar="DIR", help="reuse the dataset and true values of this run")
 
     p = add("collect", cmd_collect, "Collect a multi-policy offline dataset from a real env.")
     p.add_argument("--env", required=True, help="gymnasium id, e.g. Hopper-v5")

@@ -10,6 +10,8 @@ import uuid
 from collections.abc import Mapping
 from pathlib import Path
 
+import numpy as np
+
 from torchrl_pcm.evaluation.results import ValueEstimate
 
 
@@ -79,6 +81,64 @@ def value_table(results: Mapping[str, ValueEstimate]) -> str:
     for name, r in results.items():
         lines.append(f"| {name} | {r.value:.2f} | {r.stderr:.2f} | [{r.ci_low:.2f}, {r.ci_high:.2f}] "
                      f"| {r.undiscounted:.2f} | {r.mean_length:.1f} |")
+    return "\n".join(lines)
+
+
+def benchmark_table(results: Mapping) -> str:
+    """Markdown tables of a benchmark's results (:func:`torchrl_pcm.benchmark.run_benchmark`).
+
+    First one row per target policy: its true value and each method's estimate, then one row
+    per method with its metrics. With one seed every cell is ``value ± std``: the estimate's
+    standard error over rollouts, the metric's bootstrap std over policies. With several, the
+    estimates are ``mean ± std over seeds`` and the metrics
+    ``mean ± std over seeds [bootstrap std over policies]``.
+
+    Examples:
+        >>> t = {n: {"value": v, "stderr": 0.5} for n, v in [("a", 1.0), ("b", 2.0)]}
+        >>> est = {"PCM": {0: {"a": {"value": 1.5, "stderr": 0.1}, "b": {"value": 2.5, "stderr": 0.2}}}}
+        >>> m = {"PCM": {0: {"absolute_error": 0.5, "absolute_error_std": 0.0, "rank_correlation": 1.0,
+        ...                  "rank_correlation_std": 0.0, "regret@1": 0.0, "regret@1_std": 0.0}}}
+        >>> print(benchmark_table({"true_values": t, "estimate_details": est, "metrics": m}))
+        | policy | true value | PCM estimate |
+        |---|---|---|
+        | a | 1.0 ± 0.5 | 1.5 ± 0.1 |
+        | b | 2.0 ± 0.5 | 2.5 ± 0.2 |
+        <BLANKLINE>
+        | model | absolute error | rank correlation | regret@1 |
+        |---|---|---|---|
+        | PCM | 0.500 ± 0.000 | 1.000 ± 0.000 | 0.000 ± 0.000 |
+    """
+    metrics = ("absolute_error", "rank_correlation", "regret@1")
+    details = results["estimate_details"]
+    methods = list(details)
+    truth = results["true_values"]
+    names = list(truth)
+    lines = []
+    if all(len(by_seed) == 1 for by_seed in details.values()):
+        est = {m: next(iter(details[m].values())) for m in methods}
+        lines += ["| policy | true value | " + " | ".join(f"{m} estimate" for m in methods) + " |",
+                  "|---|---|" + "---|" * len(methods)]
+        for n in names:
+            cells = " | ".join(f"{est[m][n]['value']:.1f} ± {est[m][n]['stderr']:.1f}" for m in methods)
+            lines.append(f"| {n} | {truth[n]['value']:.1f} ± {truth[n]['stderr']:.1f} | {cells} |")
+        lines += ["", "| model | absolute error | rank correlation | regret@1 |", "|---|---|---|---|"]
+        for m in methods:
+            s = next(iter(results["metrics"][m].values()))
+            lines.append(f"| {m} | " + " | ".join(f"{s[k]:.3f} ± {s[k + '_std']:.3f}" for k in metrics) + " |")
+        return "\n".join(lines)
+    lines += ["| policy | true value | " + " | ".join(f"{m} (mean ± std over seeds)" for m in methods) + " |",
+              "|---|---|" + "---|" * len(methods)]
+    for n in names:
+        cells = []
+        for m in methods:
+            vals = [by_name[n]["value"] for by_name in details[m].values()]
+            cells.append(f"{np.mean(vals):.1f} ± {np.std(vals, ddof=1) if len(vals) > 1 else 0.0:.1f}")
+        lines.append(f"| {n} | {truth[n]['value']:.1f} ± {truth[n]['stderr']:.1f} | " + " | ".join(cells) + " |")
+    lines += ["", "| method | normalised abs. error | Spearman | regret@1 |", "|---|---|---|---|"]
+    for m in methods:
+        s = results["summary"][m]
+        cells = [f"{s[k]['mean']:.3f} ± {s[k]['seed_std']:.3f} [{s[k]['bootstrap_std']:.3f}]" for k in metrics]
+        lines.append(f"| {m} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 

@@ -1,0 +1,120 @@
+"""torchrl_pcm.benchmark: presets, spec resolution, the held-out check, the CLI mapping of
+``benchmark`` and ``quickstart`` onto the runner, and a tiny end-to-end run."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+
+from torchrl_pcm import benchmark, cli
+from torchrl_pcm.benchmark import PRESETS, BenchmarkConfig, preset, resolve_spec, run_benchmark
+
+TINY_MODEL = {"hidden_size": 16, "num_layers": 2, "encoder_hidden_size": 8, "encoder_layers": 1,
+              "embedding_size": 4, "decoder_hidden_size": 16, "decoder_layers": 2}
+
+
+def test_resolve_spec_looks_up_bare_sources(tmp_path):
+    (tmp_path / "ppo.json").write_text("{}")
+    assert resolve_spec("ppo+gauss=0.3@x", str(tmp_path)) == str(tmp_path / "ppo+gauss=0.3@x")
+    assert resolve_spec("sac", str(tmp_path)) == "sac"  # no sac.json there
+    assert resolve_spec("builtin:hopper_ars_010", str(tmp_path)) == "builtin:hopper_ars_010"
+    assert resolve_spec("random,seed=2", str(tmp_path)) == "random,seed=2"
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="unknown method"):
+        BenchmarkConfig(behaviour=("random",), targets=("a", "b", "c"), methods=("MC",))
+    with pytest.raises(ValueError, match="at least 3 target"):
+        BenchmarkConfig(behaviour=("random",), targets=("a", "b"))
+    with pytest.raises(KeyError, match="unknown preset 'nope'"):
+        preset("nope")
+
+
+def test_every_preset_builds_and_holds_its_targets_out(monkeypatch, tmp_path):
+    monkeypatch.setenv("TORCHRL_PCM_ZOO", str(tmp_path))
+    for name in PRESETS:
+        c = preset(name)
+        assert not set(c.behaviour) & set(c.targets), name
+        if c.policy_dir is not None:
+            assert c.policy_dir.startswith(str(tmp_path)), name
+
+
+def test_targets_must_be_held_out(tmp_path):
+    c = BenchmarkConfig(env_id="Hopper-v5", behaviour=("builtin:hopper_ars_010", "random"),
+                        targets=("random", "zero", "builtin:hopper_ars_040"), methods=("PAM",),
+                        out_dir=str(tmp_path))
+    with pytest.raises(ValueError, match="held out"):
+        run_benchmark(c)
+
+
+@pytest.fixture
+def captured(monkeypatch):
+    """Run CLI commands with the runner replaced by a recorder of its configuration."""
+    configs = []
+    monkeypatch.setattr(benchmark, "run_benchmark", lambda c, log=None: configs.append(c))
+    return configs
+
+
+def test_quickstart_is_the_quickstart_preset(captured):
+    assert cli.main(["quickstart"]) == 0
+    assert cli.main(["benchmark", "--preset", "quickstart"]) == 0
+    assert captured[0] == captured[1] == preset("quickstart")
+    assert cli.main(["quickstart", "--seed", "3", "--episodes", "2", "--max-updates", "5", "--horizon", "7",
+                     "--out", "qs", "--quiet"]) == 0
+    assert captured[2] == preset("quickstart", data_seed=3, seeds=(3,), episodes_per_policy=2, max_updates=5,
+                                 horizon=7, out_dir="qs", progress=False)
+
+
+def test_benchmark_flags_override_the_preset(captured):
+    assert cli.main(["benchmark", "--preset", "hopper-builtin", "--seeds", "4", "5", "--methods", "PCM", "PAM",
+                     "--action-weight", "0", "--embedding-size", "8", "--horizon", "50", "--reuse", "old",
+                     "--out", "new", "--quiet"]) == 0
+    c = captured[-1]
+    assert (c.seeds, c.methods, c.action_weight, c.horizon, c.reuse_dir, c.out_dir) == (
+        (4, 5), ("PCM", "PAM"), 0.0, 50, "old", "new")
+    assert c.model == {**benchmark.CPU_MODEL, "embedding_size": 8} and c.rollout_horizon == 50
+    assert cli.main(["benchmark", "--preset", "quickstart", "--paper-size"]) == 0
+    assert captured[-1].model == {}
+    assert cli.main(["benchmark", "--behaviour", "random", "--targets", "zero", "random,seed=1",
+                     "random,seed=2", "--methods", "PAM"]) == 0
+    assert captured[-1].model == benchmark.CPU_MODEL and captured[-1].targets[0] == "zero"
+
+
+def test_benchmark_without_preset_or_policies_is_a_one_line_error(captured, capsys):
+    assert cli.main(["benchmark"]) == 2
+    assert "--preset NAME" in capsys.readouterr().err
+    assert not captured
+
+
+def test_tiny_run_writes_table_json_and_plot(tmp_path):
+    c = preset("hopper-builtin", episodes_per_policy=1, max_steps=15, true_value_episodes=2,
+               seeds=(0, 1), methods=("PCM", "PAM"), max_updates=2, batch_episodes=2,
+               model=TINY_MODEL, rollouts=2, out_dir=str(tmp_path / "run"))
+    res = run_benchmark(c)
+    out = tmp_path / "run"
+    for name in ("results.json", "table.md", "estimates.png", "truth.json", "seed1/pcm.pt"):
+        assert (out / name).is_file(), name
+    assert not (out / "seed1" / "pcm").exists()  # training_logs=False keeps no checkpoints
+    saved = json.loads((out / "results.json").read_text())
+    names = list(saved["true_values"])
+    assert len(names) == len(c.targets)
+    for kind in ("PCM", "PAM"):
+        s = res["summary"][kind]
+        assert set(s["absolute_error"]) >= {"mean", "seed_std", "bootstrap_std", "per_seed"}
+        assert len(s["absolute_error"]["per_seed"]) == 2
+        assert s["absolute_error"]["mean"] == pytest.approx(
+            sum(saved["metrics"][kind][str(k)]["absolute_error"] for k in (0, 1)) / 2)
+        for seed in ("0", "1"):
+            for n in names:
+                detail = saved["estimate_details"][kind][seed][n]
+                assert detail["value"] == saved["estimates"][kind][seed][n] and len(detail["returns"]) == 2
+    table = (out / "table.md").read_text()
+    assert "| PCM |" in table and names[0] in table and "mean ± std over seeds" in table
+    # a second run with the same data settings reuses the dataset and the true values
+    again = run_benchmark(dataclasses.replace(c, seeds=(0,), methods=("PAM",), training_logs=True))
+    assert again["true_values"] == saved["true_values"]
+    assert (out / "seed0" / "pam" / "last.pt").is_file()
+    single = (out / "table.md").read_text()  # one seed: estimates with their own stderr
+    assert single.splitlines()[0] == "| policy | true value | PAM estimate |"

@@ -1,0 +1,463 @@
+"""The benchmark runner: OPE accuracy of PCM, PAM and FQE on held-out target policies.
+
+One job, behind both ``torchrl-pcm benchmark --preset NAME`` and ``torchrl-pcm quickstart``
+(the ``quickstart`` preset): collect a dataset from *behaviour* policies (policy specs in
+:func:`torchrl_pcm.policies.make_policy` syntax, perturbations included), train PCM and PAM with
+the same budget, fit FQE (d3rlpy, optional) per target, estimate each held-out *target*
+policy's value, measure the targets' true values in the simulator, and report the DOPE metrics
+(normalised absolute error, Spearman rank correlation, regret@1). Writes ``results.json``,
+``table.md`` and ``estimates.png`` to ``out_dir``.
+
+The dataset is collected once (``data_seed``); each seed in ``seeds`` retrains every model
+(initialisation, batches, dropout) and reseeds the OPE rollouts. The true values are measured
+after every estimate, so nothing looks at them before the metrics.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import platform
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from torchrl_pcm.data import TrajectoryDataset, collect
+from torchrl_pcm.evaluation.results import ValueEstimate
+from torchrl_pcm.evaluation.returns import discounted_return
+from torchrl_pcm.evaluation.true_value import true_value
+from torchrl_pcm.keys import DEFAULT_GAMMA
+from torchrl_pcm.metrics import summarize
+from torchrl_pcm.policies import make_policy
+from torchrl_pcm.policies.spec import parse_policy_spec
+
+__all__ = ["BenchmarkConfig", "PRESETS", "behaviour_values", "make_policies", "preset",
+           "resolve_spec", "run_benchmark"]
+
+METHODS = ("PCM", "PAM", "FQE")
+METRICS = ("absolute_error", "rank_correlation", "regret@1")
+
+#: Model size used by the CPU presets (the paper's appendix sizes are the WorldModelConfig defaults).
+CPU_MODEL = {"hidden_size": 128, "encoder_hidden_size": 64, "embedding_size": 16, "decoder_hidden_size": 128}
+
+
+@dataclasses.dataclass
+class BenchmarkConfig:
+    """Everything one benchmark run depends on.
+
+    Args:
+        env_id: gymnasium task.
+        behaviour: policy specs that collect the dataset.
+        targets: held-out policy specs to evaluate (none may also be a behaviour policy).
+        policy_dir: directory where bare spec sources (``ppo``) are looked up as ``NAME.json``.
+        episodes_per_policy, max_steps, data_seed: the dataset.
+        true_value_episodes: simulator episodes per target for the ground truth.
+        seeds: training/evaluation seeds (>= 3 for the reported std over seeds).
+        methods: subset of ``("PCM", "PAM", "FQE")``.
+        max_updates, max_time_s, batch_episodes, lr, action_weight: training (identical for PCM and
+            PAM; ``action_weight`` is the paper's lambda, used by PCM only).
+        eval_every, patience: holdout checks (``None``: every ``max_updates // 4`` updates, at
+            most 200) and early stopping (``None``: none, the whole budget is used).
+        training_logs: keep each model's checkpoints and CSV log in ``out_dir/seedS/pcm/`` etc.
+        model: WorldModelConfig overrides for both models (``{}``: the paper's sizes).
+        rollouts, horizon, gamma: OPE settings; ``horizon=None`` uses ``max_steps``. The true
+            values are measured over the same horizon.
+        fqe_steps, fqe_batch_size, fqe_lr, fqe_target_update_interval, fqe_hidden: FQE budget,
+            the same for every target.
+        out_dir: output directory; ``reuse_dir``: a previous run whose dataset and true values
+            are reused when their settings match (saves recollecting for ablations).
+        progress: progress bars.
+
+    Examples:
+        >>> c = BenchmarkConfig(behaviour=("random",), targets=("zero", "random,seed=1", "random,seed=2"))
+        >>> c.methods, c.seeds
+        (('PCM', 'PAM', 'FQE'), (0, 1, 2))
+    """
+
+    env_id: str = "Hopper-v5"
+    behaviour: tuple[str, ...] = ()
+    targets: tuple[str, ...] = ()
+    policy_dir: str | None = None
+    episodes_per_policy: int = 10
+    max_steps: int = 1000
+    data_seed: int = 0
+    true_value_episodes: int = 16
+    seeds: tuple[int, ...] = (0, 1, 2)
+    methods: tuple[str, ...] = METHODS
+    max_updates: int = 600
+    max_time_s: float | None = None
+    batch_episodes: int = 32
+    lr: float = 1e-3
+    action_weight: float = 0.01
+    eval_every: int | None = None
+    patience: int | None = None
+    training_logs: bool = False
+    model: dict = dataclasses.field(default_factory=lambda: dict(CPU_MODEL))
+    rollouts: int = 10
+    horizon: int | None = None
+    gamma: float = DEFAULT_GAMMA
+    fqe_steps: int = 2500
+    fqe_batch_size: int = 256
+    fqe_lr: float = 3e-4
+    fqe_target_update_interval: int = 5
+    fqe_hidden: tuple[int, ...] = (256, 256)
+    out_dir: str = "runs/ope-benchmark"
+    reuse_dir: str | None = None
+    progress: bool = False
+
+    def __post_init__(self):
+        unknown = set(self.methods) - set(METHODS)
+        if unknown:
+            raise ValueError(f"unknown method(s) {sorted(unknown)}; expected a subset of {METHODS}")
+        if not self.behaviour or not self.targets:
+            raise ValueError("behaviour and targets must each list at least one policy spec")
+        if len(self.targets) < 3:
+            raise ValueError(f"need at least 3 target policies for rank metrics, got {len(self.targets)}")
+        if not self.seeds:
+            raise ValueError("seeds must list at least one seed")
+        self.behaviour, self.targets = tuple(self.behaviour), tuple(self.targets)
+        self.seeds, self.methods = tuple(self.seeds), tuple(self.methods)
+        self.fqe_hidden = tuple(self.fqe_hidden)
+
+    @property
+    def rollout_horizon(self) -> int:
+        """Steps per imagined rollout and per ground-truth episode."""
+        return self.horizon or self.max_steps
+
+
+# ---------------------------------------------------------------------------- presets
+_HOPPER_ARS = dict(
+    env_id="Hopper-v5",
+    behaviour=("builtin:hopper_ars_010", "builtin:hopper_ars_100+gauss=0.3", "builtin:hopper_ars_300",
+               "builtin:hopper_ars_160+eps=0.4", "random"),
+    targets=("builtin:hopper_ars_040", "builtin:hopper_ars_100", "builtin:hopper_ars_160",
+             "builtin:hopper_ars_300+gauss=0.2", "builtin:hopper_ars_010+gauss=0.3",
+             "builtin:hopper_ars_100+eps=0.2"),
+)
+
+#: name -> BenchmarkConfig settings; ``{zoo}`` in ``policy_dir`` is the shared zoo
+#: (``$TORCHRL_PCM_ZOO``, else ``../shared/zoo`` beside the repository).
+PRESETS: dict[str, dict] = {
+    # the README's first command: the paper's model sizes, TrainingConfig's holdout schedule
+    "quickstart": dict(
+        _HOPPER_ARS, true_value_episodes=10, seeds=(0,), methods=("PCM", "PAM"), max_updates=3000,
+        eval_every=200, patience=8, training_logs=True, model={}, out_dir="quickstart-out", progress=True,
+    ),
+    "hopper-builtin": dict(_HOPPER_ARS),
+    "halfcheetah-builtin": dict(
+        env_id="HalfCheetah-v5",
+        behaviour=("builtin:halfcheetah_ars_005", "builtin:halfcheetah_ars_020+gauss=0.3",
+                   "builtin:halfcheetah_ars_100", "builtin:halfcheetah_ars_050+eps=0.4", "random"),
+        targets=("builtin:halfcheetah_ars_010", "builtin:halfcheetah_ars_020", "builtin:halfcheetah_ars_050",
+                 "builtin:halfcheetah_ars_100+gauss=0.2", "builtin:halfcheetah_ars_005+gauss=0.3",
+                 "builtin:halfcheetah_ars_020+eps=0.2"),
+    ),
+    "hopper-zoo": dict(
+        env_id="Hopper-v5", policy_dir="{zoo}/Hopper-v5",
+        behaviour=("a2c", "a2c+gauss=0.3", "sac", "sac+eps=0.5", "trpo", "trpo+gauss=0.6", "random"),
+        targets=("ppo", "a2c_best", "ppo+gauss=0.3", "ppo+eps=0.5", "sac+gauss=0.2",
+                 "trpo+eps=0.3", "trpo+gauss=0.3", "a2c+eps=0.5"),
+    ),
+    "halfcheetah-zoo": dict(
+        env_id="HalfCheetah-v5", policy_dir="{zoo}/HalfCheetah-v5",
+        behaviour=("trpo", "trpo+gauss=0.5", "a2c", "a2c+eps=0.4", "sac", "sac+gauss=0.6", "random"),
+        targets=("ppo", "a2c_best", "ppo+gauss=0.3", "ppo+eps=0.5", "sac+gauss=0.2",
+                 "sac+eps=0.3", "trpo+eps=0.5", "a2c+gauss=0.3"),
+    ),
+}
+
+
+def _zoo_dir() -> Path:
+    env = os.environ.get("TORCHRL_PCM_ZOO")
+    return Path(env) if env else Path(__file__).resolve().parents[1].parent / "shared" / "zoo"
+
+
+def preset(name: str, **overrides) -> BenchmarkConfig:
+    """The configuration of preset ``name`` (see :data:`PRESETS`), with ``overrides`` applied.
+
+    ``quickstart``: the README's job (Hopper ARS ladder, one seed, PCM and PAM at the paper's
+    sizes, 3000 updates). ``hopper-builtin`` / ``halfcheetah-builtin``: the package's ARS
+    ladders, three seeds, CPU-sized models. ``hopper-zoo`` / ``halfcheetah-zoo``: the shared
+    zoo's policies, their perturbations and a random policy; targets are the held-out zoo
+    policies (``ppo``, ``a2c_best``) and unseen perturbations.
+
+    Examples:
+        >>> preset("hopper-builtin").targets[0]
+        'builtin:hopper_ars_040'
+        >>> preset("quickstart", max_updates=20).max_updates
+        20
+    """
+    if name not in PRESETS:
+        raise KeyError(f"unknown preset {name!r}; available: {sorted(PRESETS)}")
+    settings = dict(PRESETS[name])
+    if settings.get("policy_dir"):
+        settings["policy_dir"] = settings["policy_dir"].format(zoo=_zoo_dir())
+    return BenchmarkConfig(**{**settings, **overrides})
+
+
+# ---------------------------------------------------------------------------- helpers
+def resolve_spec(spec: str, policy_dir: str | None) -> str:
+    """Prefix a bare SOURCE with ``policy_dir`` when ``policy_dir/SOURCE.json`` exists.
+
+    Examples:
+        >>> resolve_spec("random+gauss=0.1", "/nowhere")
+        'random+gauss=0.1'
+    """
+    if policy_dir is None:
+        return spec
+    source, _, _ = parse_policy_spec(spec)
+    bare = "/" not in source and ":" not in source and not source.startswith(("random", "zero"))
+    if bare and (Path(policy_dir) / f"{source}.json").is_file():
+        return str(Path(policy_dir) / spec)
+    return spec
+
+
+def make_policies(specs, env_id: str, policy_dir: str | None = None) -> dict:
+    """``{name: module}`` for a list of specs; names must be unique.
+
+    Examples:
+        >>> sorted(make_policies(["zero", "random@r"], "Pendulum-v1"))
+        ['r', 'zero']
+    """
+    out = {}
+    for spec in specs:
+        name, module = make_policy(resolve_spec(spec, policy_dir), env_id)
+        if name in out:
+            raise ValueError(f"two policy specs give the same name {name!r}; add @NAME to one of them")
+        out[name] = module
+    return out
+
+
+def behaviour_values(dataset: TrajectoryDataset, gamma: float) -> dict[str, float]:
+    """Per behaviour policy, the mean discounted return of its episodes in the data
+    (a check of the value scale that needs no target information).
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from torchrl_pcm.data import DatasetInfo
+        >>> td = TensorDict({"observation": torch.zeros(3, 1), "action": torch.zeros(3, 1),
+        ...     "next": {"observation": torch.zeros(3, 1), "reward": torch.ones(3, 1),
+        ...              "done": torch.tensor([False, True, True])}}, [3])
+        >>> behaviour_values(TrajectoryDataset(td, info=DatasetInfo(env_id="x", policy_names=["pi"])), 0.5)
+        {'pi': 1.25}
+    """
+    padded = dataset.padded  # zeros after each episode's end
+    disc = discounted_return(padded.get(("next", "reward")).squeeze(-1), gamma)[0]
+    out: dict[str, list[float]] = {}
+    for value, pid in zip(disc.tolist(), dataset.episode_policy_ids.tolist()):
+        name = dataset.policy_names[pid] if pid < len(dataset.policy_names) else str(pid)
+        out.setdefault(name, []).append(value)
+    return {k: float(np.mean(v)) for k, v in out.items()}
+
+
+_DATA_KEYS = ("env_id", "behaviour", "policy_dir", "episodes_per_policy", "max_steps", "data_seed")
+_TRUTH_KEYS = ("env_id", "targets", "policy_dir", "true_value_episodes", "gamma", "data_seed")
+
+
+def _settings(c: BenchmarkConfig, keys, **extra) -> dict:
+    """The settings a saved dataset / truth.json depends on, as JSON would read them back."""
+    return json.loads(json.dumps({**{k: getattr(c, k) for k in keys}, **extra}, default=list))
+
+
+def _load_or_collect(c: BenchmarkConfig, out: Path, behaviour: dict, log) -> TrajectoryDataset:
+    want = _settings(c, _DATA_KEYS)
+    for base in ([Path(c.reuse_dir)] if c.reuse_dir else []) + [out]:
+        manifest = base / "data_settings.json"
+        if manifest.is_file() and json.loads(manifest.read_text()) == want:
+            log(f"reusing dataset from {base / 'data'}")
+            return TrajectoryDataset.load(base / "data")
+    dataset = TrajectoryDataset(collect(c.env_id, behaviour, num_episodes=c.episodes_per_policy,
+                                        max_steps=c.max_steps, seed=c.data_seed, progress=c.progress))
+    dataset.save(out / "data", overwrite=True)
+    (out / "data_settings.json").write_text(json.dumps(want))
+    return dataset
+
+
+def _load_or_measure_truth(c: BenchmarkConfig, out: Path, targets: dict, log) -> dict[str, ValueEstimate]:
+    want = _settings(c, _TRUTH_KEYS, max_steps=c.rollout_horizon)
+    for base in ([Path(c.reuse_dir)] if c.reuse_dir else []) + [out]:
+        path = base / "truth.json"
+        if path.is_file() and json.loads(path.read_text())["settings"] == want:
+            log(f"reusing true values from {path}")
+            return {n: ValueEstimate(**{k: v for k, v in d.items() if k != "mean_length"})
+                    for n, d in json.loads(path.read_text())["values"].items()}
+    truth = {name: true_value(c.env_id, pol, num_episodes=c.true_value_episodes, gamma=c.gamma,
+                              max_steps=c.rollout_horizon, seed=c.data_seed, name=name)
+             for name, pol in targets.items()}
+    (out / "truth.json").write_text(json.dumps({"settings": want, "values": {n: t.to_dict() for n, t in truth.items()}}))
+    return truth
+
+
+def _train(c: BenchmarkConfig, dataset: TrajectoryDataset, kind: str, seed: int, out: Path):
+    from torchrl_pcm.training import TrainingConfig, WorldModelTrainer, build_model
+
+    torch.manual_seed(seed)
+    model = build_model(dataset, policy_conditioned=kind == "PCM", **c.model)
+    config = TrainingConfig(
+        max_updates=c.max_updates, max_time_s=c.max_time_s, seed=seed, batch_episodes=c.batch_episodes,
+        lr=c.lr, action_weight=c.action_weight if kind == "PCM" else 0.0,
+        eval_every=c.eval_every or max(1, min(200, c.max_updates // 4)), patience=c.patience or 10**6,
+        progress=c.progress, **({} if c.training_logs else {"logger": None, "checkpoint_every": 0}),
+    )
+    run_dir = out / f"seed{seed}" / kind.lower() if c.training_logs else None
+    trainer = WorldModelTrainer(model, dataset, config, out_dir=run_dir)
+    model = trainer.fit()
+    model.save(out / f"seed{seed}" / f"{kind.lower()}.pt")
+    return model, trainer
+
+
+def _estimate(c: BenchmarkConfig, model, targets: dict, seed: int, dataset) -> dict[str, ValueEstimate]:
+    """The one OPE call of the runner."""
+    from torchrl_pcm.evaluation import evaluate
+
+    return evaluate(model, targets, num_rollouts=c.rollouts, max_steps=c.rollout_horizon, gamma=c.gamma,
+                    seed=seed, initial_observations=dataset, env_id=c.env_id, progress=c.progress)
+
+
+def _fqe(c: BenchmarkConfig, dataset, targets: dict, seed: int) -> dict[str, ValueEstimate]:
+    from torchrl_pcm.baselines.fqe import FQESettings, fqe_evaluate
+
+    settings = FQESettings(n_steps=c.fqe_steps, batch_size=c.fqe_batch_size, learning_rate=c.fqe_lr,
+                           target_update_interval=c.fqe_target_update_interval,
+                           hidden_units=c.fqe_hidden, seed=seed)
+    return fqe_evaluate(dataset, targets, gamma=c.gamma, settings=settings, progress=False)
+
+
+def _seed_mean_estimate(name: str, values: list[float], gamma: float) -> ValueEstimate:
+    n = len(values)
+    return ValueEstimate.from_returns(name, values, [math.nan] * n, [0] * n, gamma)
+
+
+def _summary(c: BenchmarkConfig, metrics: dict, estimates: dict, true_v: list[float], names: list[str]) -> dict:
+    summary = {}
+    for kind in c.methods:
+        summary[kind] = {}
+        for key in METRICS:
+            vals = [metrics[kind][s][key] for s in c.seeds]
+            boots = [metrics[kind][s][f"{key}_std"] for s in c.seeds]
+            summary[kind][key] = {
+                "mean": float(np.nanmean(vals)),
+                "seed_std": float(np.nanstd(vals, ddof=1)) if len(vals) > 1 else math.nan,
+                "bootstrap_std": float(np.nanmean(boots)),
+                "per_seed": vals,
+            }
+        mean_est = [float(np.mean([estimates[kind][s][n].value for s in c.seeds])) for n in names]
+        summary[kind]["seed_mean_estimates"] = summarize(true_v, mean_est, seed=0)
+    return summary
+
+
+# ---------------------------------------------------------------------------- the job
+def run_benchmark(c: BenchmarkConfig, log: Callable[[str], None] | None = None) -> dict:
+    """Run the benchmark; returns the results dict (also ``out_dir/results.json``).
+
+    Args:
+        c: the configuration (e.g. from :func:`preset`).
+        log: called with each progress line (default: print with the elapsed time).
+
+    Examples:
+        >>> res = run_benchmark(preset("hopper-builtin", seeds=(0,), max_updates=50))  # doctest: +SKIP
+        >>> res["summary"]["PCM"]["absolute_error"]["mean"]  # doctest: +SKIP
+    """
+    from torchrl_pcm.reporting import benchmark_table, plot_estimates
+
+    out = Path(c.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    timings: dict[str, float] = {}
+    t_all, cpu_all = time.perf_counter(), time.process_time()
+    log = log or (lambda msg: print(f"[{time.perf_counter() - t_all:7.1f}s] {msg}", flush=True))
+
+    if "FQE" in c.methods:
+        try:
+            from torchrl_pcm.baselines.fqe import require_d3rlpy
+
+            require_d3rlpy()
+        except ImportError as err:
+            raise ImportError(f"{err}; or leave FQE out: methods=('PCM', 'PAM') / --methods PCM PAM") from err
+    behaviour = make_policies(c.behaviour, c.env_id, c.policy_dir)
+    targets = make_policies(c.targets, c.env_id, c.policy_dir)
+    overlap = set(behaviour) & set(targets)
+    if overlap:
+        raise ValueError(f"target policies must be held out of the data; both sets contain {sorted(overlap)}")
+
+    t = time.perf_counter()
+    dataset = _load_or_collect(c, out, behaviour, log)
+    timings["collect"] = time.perf_counter() - t
+    log(f"dataset: {dataset.num_episodes} episodes, {len(dataset)} transitions")
+    names = list(targets)
+
+    estimates: dict[str, dict[int, dict[str, ValueEstimate]]] = {m: {} for m in c.methods}
+    train_info: dict[str, dict[int, dict]] = {m: {} for m in c.methods}
+    for seed in c.seeds:
+        for kind in ("PCM", "PAM"):
+            if kind not in c.methods:
+                continue
+            t = time.perf_counter()
+            model, trainer = _train(c, dataset, kind, seed, out)
+            t_train = time.perf_counter() - t
+            t = time.perf_counter()
+            estimates[kind][seed] = _estimate(c, model, targets, seed, dataset)
+            t_eval = time.perf_counter() - t
+            train_info[kind][seed] = {"updates": trainer.updates, "holdout_mse": trainer.best_score,
+                                      "train_s": t_train, "evaluate_s": t_eval,
+                                      "nonfinite_rollouts": sum(e.num_nonfinite for e in estimates[kind][seed].values())}
+            log(f"seed {seed} {kind}: {trainer.updates} updates in {t_train:.0f} s, holdout MSE "
+                f"{trainer.best_score:.4f}, OPE {t_eval:.0f} s")
+        if "FQE" in c.methods:
+            t = time.perf_counter()
+            estimates["FQE"][seed] = _fqe(c, dataset, targets, seed)
+            train_info["FQE"][seed] = {"steps": c.fqe_steps, "train_s": time.perf_counter() - t}
+            log(f"seed {seed} FQE: {len(names)} fits in {time.perf_counter() - t:.0f} s")
+
+    # measured after every estimate: no method sees them, nor the policies' random streams they use
+    t = time.perf_counter()
+    truth = _load_or_measure_truth(c, out, targets, log)
+    timings["true_values"] = time.perf_counter() - t
+    true_v = [truth[n].value for n in names]
+    spread = float(np.std(true_v))
+    log(f"true values: spread (std over targets) {spread:.1f}, largest stderr "
+        f"{max(truth[n].stderr for n in names):.1f}")
+    metrics = {kind: {s: summarize(true_v, [estimates[kind][s][n].value for n in names], seed=s)
+                      for s in c.seeds} for kind in c.methods}
+    for kind in c.methods:
+        for s, m in metrics[kind].items():
+            log(f"seed {s} {kind}: abs error {m['absolute_error']:.3f}, Spearman "
+                f"{m['rank_correlation']:.3f}, regret@1 {m['regret@1']:.3f}")
+
+    if len(c.seeds) == 1:
+        plotted, title = {k: estimates[k][c.seeds[0]] for k in c.methods}, f"{c.env_id}: held-out targets"
+    else:
+        plotted = {k: {n: _seed_mean_estimate(n, [estimates[k][s][n].value for s in c.seeds], c.gamma)
+                       for n in names} for k in c.methods}
+        title = f"{c.env_id}: held-out targets (mean over {len(c.seeds)} seeds)"
+    plot = plot_estimates({n: truth[n].value for n in names}, plotted, out / "estimates.png", title=title)
+    timings["total_wall_s"] = time.perf_counter() - t_all
+    timings["total_cpu_s"] = time.process_time() - cpu_all
+    results = {
+        "config": dataclasses.asdict(c),
+        "machine": {"platform": platform.platform(), "processor": platform.processor(),
+                    "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+                    "python": sys.version.split()[0], "torch": torch.__version__},
+        "dataset": {"episodes": dataset.num_episodes, "transitions": len(dataset),
+                    "behaviour_values_in_data": behaviour_values(dataset, c.gamma)},
+        "true_values": {n: truth[n].to_dict() for n in names},
+        "true_value_spread": spread,
+        "estimates": {k: {s: {n: e.value for n, e in est.items()} for s, est in by_seed.items()}
+                      for k, by_seed in estimates.items()},
+        "estimate_details": {k: {s: {n: e.to_dict() for n, e in est.items()} for s, est in by_seed.items()}
+                             for k, by_seed in estimates.items()},
+        "metrics": metrics,
+        "summary": _summary(c, metrics, estimates, true_v, names),
+        "training": train_info,
+        "timings_s": timings,
+    }
+    (out / "results.json").write_text(json.dumps(results, indent=2, default=float))
+    table = benchmark_table(results)
+    (out / "table.md").write_text(table + "\n")
+    print("\n" + table + f"\n\nplot: {plot}\nresults: {out / 'results.json'}", flush=True)
+    return results
