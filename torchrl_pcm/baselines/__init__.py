@@ -1,7 +1,8 @@
 """Peer off-policy evaluation methods to compare PCM with (optional extras).
 
 - :mod:`torchrl_pcm.baselines.fqe`: Fitted Q Evaluation through d3rlpy (extra ``fqe``:
-  ``pip install "torchrl-pcm[fqe]"``). Importing this package never imports d3rlpy.
+  ``pip install "torchrl-pcm[fqe]"``), with :mod:`torchrl_pcm.baselines.d3rlpy_adapter` turning
+  our datasets and policies into d3rlpy's. Importing this package never imports d3rlpy.
 """
 
 from torchrl_pcm.baselines.fqe import (
