@@ -137,5 +137,6 @@ def test_one_implementation_of_each_rule():
 
     for module in (pcm_env, ope, models):
         src = inspect.getsource(module)
-        for rule in ("torch.clamp(", "isfinite(", "termination_fn(", "max_steps >=", ">= self.max_steps"):
-            assert rule not in src.replace("torch.isfinite(obs).all()", ""), (module.__name__, rule)
+        for rule in ("torch.clamp(", "torch.where(finite", "termination_fn(", ">= self.max_steps",
+                     "step_count + 1", "advance("):
+            assert rule not in src, (module.__name__, rule)

@@ -9,8 +9,10 @@ from torchrl_pcm.envs.termination import (
     supported_env_ids,
     termination_fn,
 )
+from torchrl_pcm.envs.tracker import EncoderStateTracker
 
 __all__ = [
+    "EncoderStateTracker",
     "ImaginedStep",
     "PCMEnv",
     "TerminationRule",

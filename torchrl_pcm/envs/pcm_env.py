@@ -105,7 +105,9 @@ class PCMEnv(ModelBasedEnvBase):
         device: defaults to the model's device.
         batch_size: keep the default ``()`` (any batch, planners); a fixed ``[N]`` is only needed
             for TorchRL transforms that build tensors from specs without expanding them to the
-            tensordict's batch (e.g. ``TensorDictPrimer`` of a recurrent policy).
+            tensordict's batch (``RewardSum``, a recurrent policy's ``TensorDictPrimer``).
+            ``InitTracker`` and ``StepCounter`` are not needed: the env writes ``is_init`` and
+            ``step_count`` itself.
         run_type_checks: TorchRL's per-step spec checks (slow).
 
     Examples:

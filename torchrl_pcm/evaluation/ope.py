@@ -12,7 +12,8 @@ import warnings
 from collections.abc import Mapping
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
+from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import set_exploration_type
 
 from torchrl_pcm.envs.pcm_env import PCMEnv, as_initial_observations
@@ -73,6 +74,29 @@ def starting_observations(pool: torch.Tensor, num: int, seed: int = 0) -> torch.
     reps = -(-num // e)
     idx = torch.cat([torch.randperm(e, generator=g) for _ in range(reps)])[:num]
     return pool[idx.to(pool.device)]
+
+
+def check_policy_output(name: str, policy, env: PCMEnv, observation: torch.Tensor) -> None:
+    """Call ``policy`` once on a fresh start and check its action: present, right shape, finite.
+
+    A policy that emits NaN would otherwise end every imagined rollout at its first step with
+    reward 0 (the non-finite guard), a value that can outrank real policies.
+    """
+    td = env.step_module.reset_state(observation.to(env.device))
+    try:
+        action = policy(td).get("action", None)
+    except Exception as err:
+        raise ValueError(f"policy {name!r} failed on a start observation: {err}") from err
+    act_dim = env.model.act_dim
+    if action is None:
+        raise ValueError(f"policy {name!r} wrote no 'action' (it must write 'action' [*B, {act_dim}])")
+    if action.shape[-1:] != (act_dim,):
+        raise ValueError(
+            f"policy {name!r} wrote actions of shape {list(action.shape)}; the model's actions "
+            f"have {act_dim} dimensions"
+        )
+    if not bool(torch.isfinite(action).all()):
+        raise ValueError(f"policy {name!r} wrote non-finite actions (NaN/inf) on a start observation")
 
 
 def _chunks(names: list[str], rows_per_policy: int, max_batch_size: int, batch_policies: bool):
@@ -158,24 +182,26 @@ def evaluate(
     if not 0.0 <= gamma <= 1.0:
         raise ValueError(f"gamma must be in [0, 1], got {gamma}")
     num_rollouts, max_steps = int(num_rollouts), int(max_steps)
-    if isinstance(model_or_env, PCMEnv):
+    transformed = isinstance(model_or_env, TransformedEnv)
+    base = model_or_env.base_env if transformed else model_or_env
+    if isinstance(base, PCMEnv):
         env = model_or_env
-        if env.batch_size != torch.Size([]):
+        if base.batch_size != torch.Size([]):
             raise ValueError(
                 f"evaluate needs a PCMEnv with batch_size=() (the rollouts set the batch), got "
-                f"batch_size={list(env.batch_size)}"
+                f"batch_size={list(base.batch_size)}"
             )
         env.set_seed(seed)
     elif isinstance(model_or_env, PolicyConditionedWorldModel):
-        env = PCMEnv(model_or_env, initial_observations, env_id=env_id, termination=termination,
-                     max_steps=max_steps, sample=sample, seed=seed)
+        env = base = PCMEnv(model_or_env, initial_observations, env_id=env_id,
+                            termination=termination, max_steps=max_steps, sample=sample, seed=seed)
     else:
         raise TypeError(
-            "model_or_env must be a PolicyConditionedWorldModel or a PCMEnv, got "
-            f"{type(model_or_env).__name__}"
+            "model_or_env must be a PolicyConditionedWorldModel, a PCMEnv or a TransformedEnv "
+            f"over a PCMEnv, got {type(model_or_env).__name__}"
         )
-    pool, _ = as_initial_observations(initial_observations, env.model.obs_dim)
-    pool = env.initial_observations if pool is None else pool.to(env.device)
+    pool, _ = as_initial_observations(initial_observations, base.model.obs_dim)
+    pool = base.initial_observations if pool is None else pool.to(base.device)
     if pool is None:
         raise ValueError(
             "no starting observations: pass initial_observations= (tensor [E, obs_dim] or a "
@@ -183,25 +209,35 @@ def evaluate(
         )
     starts = starting_observations(pool, num_rollouts, seed)
     names = [str(k) for k in policies]
-    chunks = _chunks(names, num_rollouts, max_batch_size, batch_policies)
+    # a TransformedEnv runs TorchRL's own rollout (its transforms apply), one policy at a time
+    chunks = _chunks(names, num_rollouts, max_batch_size, batch_policies and not transformed)
     returns: dict[str, tuple] = {}
     bar = tqdm(total=len(chunks) * max_steps, disable=not progress, desc="evaluate", unit="step")
     explore = (set_exploration_type(exploration_type) if exploration_type is not None
                else contextlib.nullcontext())
     try:
-        devices = [env.device] if env.device.type == "cuda" else []
+        devices = [base.device] if base.device.type == "cuda" else []
         with torch.random.fork_rng(devices=devices), explore, torch.no_grad():
+            for name in names:
+                check_policy_output(name, policies[name], base, starts)
             torch.manual_seed(seed)
             for chunk in chunks:
-                start = env.initial_tensordict(observations=starts.repeat(len(chunk), 1))
+                start = env.reset(TensorDict({"observation": starts.repeat(len(chunk), 1)},
+                                             [len(chunk) * num_rollouts], device=base.device),
+                                  set_state=True)
                 done_steps = [0]
 
                 def tick(t, _d=done_steps):
                     _d[0] = t + 1
                     bar.update(1)
 
-                traj = env.lean_rollout([policies[n] for n in chunk] if len(chunk) > 1
-                                        else policies[chunk[0]], max_steps, start, callback=tick)
+                if transformed:
+                    traj = env.rollout(max_steps, policies[chunk[0]], tensordict=start,
+                                       auto_reset=False, break_when_any_done=False)
+                    bar.update(max_steps)
+                else:
+                    traj = env.lean_rollout([policies[n] for n in chunk] if len(chunk) > 1
+                                            else policies[chunk[0]], max_steps, start, callback=tick)
                 bar.update(max_steps - done_steps[0])
                 disc, undisc, lengths, bad = rollout_returns(traj, gamma)
                 for i, name in enumerate(chunk):
