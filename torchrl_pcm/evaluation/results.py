@@ -13,8 +13,9 @@ from scipy import stats
 class ValueEstimate:
     """The value of one policy, estimated from a set of rollouts.
 
-    The same type is returned by :func:`torchrl_pcm.data.true_value` (real simulator) and by
-    :func:`torchrl_pcm.evaluate` (learned model), so the two line up field by field.
+    The same type is returned by :func:`~torchrl_pcm.evaluation.true_value.true_value` (real
+    simulator) and by :func:`torchrl_pcm.evaluate` (learned model), so the two line up field by
+    field.
 
     Attributes:
         name: the policy's name.
