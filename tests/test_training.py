@@ -24,7 +24,7 @@ def quiet(**kw):
 def hopper_data():
     policies = {"ars_010": load_builtin_policy("Hopper-v5", "hopper_ars_010"),
                 "ars_160": load_builtin_policy("Hopper-v5", "hopper_ars_160")}
-    return TrajectoryDataset(collect("Hopper-v5", policies, episodes_per_policy=6, max_steps=80,
+    return TrajectoryDataset(collect("Hopper-v5", policies, num_episodes=6, max_steps=80,
                                      seed=0, progress=False))
 
 
@@ -32,7 +32,7 @@ def hopper_data():
 def two_policy_data():
     # two policies whose actions differ sharply: z must tell them apart to predict actions
     policies = {"zero": ZeroPolicy(3), "random": RandomPolicy(3, seed=1)}
-    return TrajectoryDataset(collect("Hopper-v5", policies, episodes_per_policy=10, max_steps=40,
+    return TrajectoryDataset(collect("Hopper-v5", policies, num_episodes=10, max_steps=40,
                                      seed=1, progress=False))
 
 
@@ -145,3 +145,109 @@ def test_config_errors_are_named():
         TrainingConfig(chunk_len=0)
     with pytest.raises(ValueError, match="holdout_fraction"):
         TrainingConfig(holdout_fraction=1.0)
+
+
+def test_resume_refuses_same_size_data_with_other_content(hopper_data, tmp_path):
+    """Same episodes and lengths, one reward changed: the content fingerprint differs."""
+    WorldModelTrainer(build_model(hopper_data, **SMALL), hopper_data, quiet(max_updates=5),
+                      out_dir=tmp_path).fit()
+    data = hopper_data.data.clone()
+    data["next", "reward"][3] += 1.0
+    tampered = TrajectoryDataset(data, info=hopper_data.info)
+    assert tampered.num_episodes == hopper_data.num_episodes and len(tampered) == len(hopper_data)
+    with pytest.raises(ValueError, match="different dataset"):
+        WorldModelTrainer.resume(tmp_path / "last.pt", tampered)
+
+
+def test_a_diverging_run_stops_with_an_error_and_saves_no_nan_model(hopper_data, tmp_path):
+    torch.manual_seed(0)
+    model = build_model(hopper_data, **SMALL)
+    trainer = WorldModelTrainer(model, hopper_data, quiet(max_updates=40, lr=1e8, checkpoint_every=1),
+                                out_dir=tmp_path)
+    with pytest.raises(FloatingPointError, match=r"diverged (at|by) update \d+"):
+        trainer.fit()
+    for path in tmp_path.glob("*.pt"):  # whatever was saved before the divergence is finite
+        loaded = PolicyConditionedWorldModel.load(path)
+        assert all(bool(torch.isfinite(v).all()) for k, v in loaded.state_dict().items()
+                   if k not in ("obs_low", "obs_high"))
+    with torch.no_grad():
+        model.dynamics.output_layer.bias[0] = float("nan")
+    with pytest.raises(FloatingPointError, match=r"dynamics.output_layer.bias.*never saved"):
+        model.save(tmp_path / "nan.pt")
+    assert not (tmp_path / "nan.pt").exists()
+
+
+def test_train_takes_a_tensordict_or_a_replay_buffer(hopper_data):
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+    cfg = quiet(max_updates=3)
+    from_td = train(hopper_data.data.clone(), config=cfg, **SMALL)
+    rb = ReplayBuffer(storage=LazyTensorStorage(len(hopper_data)))
+    rb.extend(hopper_data.data.clone())
+    from_rb = train(rb, config=cfg, **SMALL)
+    direct = train(hopper_data, config=cfg, **SMALL)
+    for m in (from_td, from_rb):
+        for (k, a), b in zip(m.state_dict().items(), direct.state_dict().values()):
+            torch.testing.assert_close(a, b, rtol=0, atol=0, msg=k)
+    with pytest.raises(TypeError, match="TrajectoryDataset, a TensorDict"):
+        train([1, 2, 3], config=cfg)
+
+
+def test_any_torchrl_logger_and_the_log_interval(hopper_data, tmp_path):
+    from torchrl.record.loggers import Logger
+
+    class Recording(Logger):
+        def __init__(self):
+            super().__init__(exp_name="rec", log_dir=str(tmp_path))
+            self.rows = []
+
+        def _create_experiment(self):
+            return None
+
+        def log_scalar(self, name, value, step=None):
+            self.rows.append((name, step))
+
+        def log_video(self, *a, **k): ...
+        def log_hparams(self, *a, **k): ...
+        def log_histogram(self, *a, **k): ...
+        def __repr__(self):
+            return "Recording()"
+
+    rec = Recording()
+    WorldModelTrainer(build_model(hopper_data, **SMALL), hopper_data,
+                      quiet(max_updates=20, logger=rec, log_every=7, eval_every=10)).fit()
+    train_steps = sorted({s for n, s in rec.rows if n.startswith("train/")})
+    holdout_steps = sorted({s for n, s in rec.rows if n.startswith("holdout/")})
+    assert train_steps == [7, 14] and holdout_steps == [10, 20]
+
+
+def test_a_named_logger_without_out_dir_says_nothing_is_logged(hopper_data):
+    with pytest.warns(UserWarning, match="nothing is logged"):
+        WorldModelTrainer(build_model(hopper_data, **SMALL), hopper_data,
+                          quiet(max_updates=2, logger="csv")).fit()
+
+
+def test_ctrl_c_finishes_the_update_and_leaves_a_resumable_checkpoint(hopper_data, tmp_path):
+    import os
+    import signal
+
+    cfg = dict(max_updates=30, checkpoint_every=0)
+    torch.manual_seed(0)
+    full = WorldModelTrainer(build_model(hopper_data, **SMALL), hopper_data, quiet(**cfg),
+                             out_dir=tmp_path / "full").fit()
+    torch.manual_seed(0)
+    trainer = WorldModelTrainer(build_model(hopper_data, **SMALL), hopper_data, quiet(**cfg),
+                                out_dir=tmp_path / "part")
+    update = trainer._update
+
+    def interrupting_update():  # SIGINT arrives in the middle of update 12
+        if trainer.updates == 11:
+            os.kill(os.getpid(), signal.SIGINT)
+        return update()
+
+    trainer._update = interrupting_update
+    with pytest.raises(KeyboardInterrupt, match="after update 12"):
+        trainer.fit()
+    resumed = WorldModelTrainer.resume(tmp_path / "part" / "last.pt", hopper_data).fit()
+    for (k, a), b in zip(resumed.state_dict().items(), full.state_dict().values()):
+        torch.testing.assert_close(a, b, rtol=0, atol=0, msg=k)

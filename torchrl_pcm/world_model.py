@@ -348,8 +348,19 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
             else self.initial_observations.detach().cpu(),
         }
 
+    def check_finite(self, when: str = "") -> None:
+        """Raise ``FloatingPointError`` if a weight or statistic is NaN/inf (a diverged model)."""
+        bad = [k for k, v in self.state_dict().items() if v.is_floating_point()
+               and not bool(torch.isfinite(v).all()) and k not in ("obs_low", "obs_high")]
+        if bad:
+            raise FloatingPointError(
+                f"the model has non-finite values{' at ' + when if when else ''} in {bad[:5]}"
+                f"{' ...' if len(bad) > 5 else ''}: a diverged model is never saved"
+            )
+
     def save(self, path: str | os.PathLike) -> Path:
-        """Write the model atomically (temporary file, then rename)."""
+        """Write the model atomically (temporary file, then rename); refuses non-finite weights."""
+        self.check_finite()
         return atomic_torch_save(self.checkpoint_dict(), path)
 
     @classmethod

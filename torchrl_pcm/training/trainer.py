@@ -1,92 +1,31 @@
-"""Training a world model: truncated BPTT over whole episodes, holdout early stopping, checkpoints."""
+"""The fit loop: truncated BPTT over whole episodes, holdout early stopping, checkpoints, logging."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import hashlib
 import math
 import os
+import signal
+import threading
 import time
+import warnings
 from pathlib import Path
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.record.loggers import get_logger
+from torchrl.record.loggers import Logger, get_logger
 from tqdm.auto import tqdm
 
-from torchrl_pcm.envs.factory import env_action_bounds
 from torchrl_pcm.keys import MASK
 from torchrl_pcm.objectives import PCMLoss, total_loss
-from torchrl_pcm.world_model import (
-    PolicyConditionedWorldModel,
-    WorldModelConfig,
-    atomic_torch_save,
-    read_checkpoint,
-)
+from torchrl_pcm.training.config import TrainingConfig
+from torchrl_pcm.world_model import PolicyConditionedWorldModel, atomic_torch_save, read_checkpoint
+
+__all__ = ["WorldModelTrainer", "as_dataset", "data_fingerprint"]
 
 TRAINER_FORMAT = "torchrl-pcm/trainer"
-
-__all__ = ["TrainingConfig", "WorldModelTrainer", "build_model", "train"]
-
-
-@dataclasses.dataclass
-class TrainingConfig:
-    """Optimisation settings. The defaults suit a 2-core CPU: about 10 minutes for 200k transitions.
-
-    The paper trains with lr 1e-4 for tens of thousands of epochs; on a CPU that is out of reach,
-    so the default uses lr 1e-3 with early stopping: 4500 updates of 32 episodes x 50 steps (7.2M
-    transitions, about 36 passes over 200k) at the measured ~12k transitions/s of the paper's
-    architecture on one thread (``benchmarks/training_speed.py``). :meth:`gpu` gives a
-    larger-budget setting.
-
-    Args:
-        batch_episodes: episodes per batch (paper: 32).
-        chunk_len: truncated-BPTT chunk length; the encoder state is carried across chunks, so z_t
-            always depends on the whole history from the episode start (paper's code: 50).
-        lr, weight_decay, grad_clip: Adam settings and gradient-norm clipping.
-        max_updates: optimizer steps (one per chunk).
-        max_time_s: optional wall-clock budget; training stops after it.
-        eval_every: updates between holdout evaluations.
-        patience: holdout evaluations without improvement before stopping.
-        holdout_fraction: fraction of episodes held out (split by episode, seeded).
-        action_weight, dynamics_loss: passed to :class:`~torchrl_pcm.PCMLoss`.
-        checkpoint_every: updates between checkpoints (0: only at the end and at best scores).
-        seed: seeds the split, the batch sampling, dropout and the initial weights.
-        logger: ``"csv"``, ``"wandb"`` (offline unless WANDB_MODE says otherwise),
-            ``"tensorboard"`` or ``None``.
-        progress: show a progress bar.
-    """
-
-    batch_episodes: int = 32
-    chunk_len: int = 50
-    lr: float = 1e-3
-    weight_decay: float = 0.0
-    grad_clip: float = 10.0
-    max_updates: int = 4500
-    max_time_s: float | None = None
-    eval_every: int = 200
-    patience: int = 8
-    holdout_fraction: float = 0.1
-    action_weight: float = 0.01
-    dynamics_loss: str = "nll"
-    checkpoint_every: int = 1000
-    seed: int = 0
-    logger: str | None = "csv"
-    progress: bool = True
-
-    @classmethod
-    def gpu(cls, **overrides) -> TrainingConfig:
-        """A larger budget for a GPU: the paper's lr and far more updates."""
-        return cls(**{"lr": 3e-4, "max_updates": 100_000, "eval_every": 1000, "patience": 20, **overrides})
-
-    def __post_init__(self):
-        if self.logger not in (None, "csv", "wandb", "tensorboard", "mlflow"):
-            raise ValueError(f"TrainingConfig.logger must be csv, wandb, tensorboard, mlflow or None, "
-                             f"got {self.logger!r}")
-        for name in ("batch_episodes", "chunk_len", "max_updates", "eval_every", "patience"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"TrainingConfig.{name} must be >= 1, got {getattr(self, name)}")
-        if not 0.0 < self.holdout_fraction < 1.0:
-            raise ValueError(f"holdout_fraction must be in (0, 1), got {self.holdout_fraction}")
 
 
 class WorldModelTrainer:
@@ -106,6 +45,7 @@ class WorldModelTrainer:
     Examples:
         >>> from torchrl_pcm.data import TrajectoryDataset, collect
         >>> from torchrl_pcm.policies import RandomPolicy
+        >>> from torchrl_pcm.training import TrainingConfig, build_model
         >>> data = TrajectoryDataset(collect("Hopper-v5", {"rand": RandomPolicy(3, -1.0, 1.0, seed=0)},
         ...                                  num_episodes=4, max_steps=20, progress=False))
         >>> model = build_model(data, hidden_size=16, encoder_hidden_size=8, embedding_size=4,
@@ -125,6 +65,7 @@ class WorldModelTrainer:
         out_dir: str | os.PathLike | None = None,
     ):
         self.config = config = config or TrainingConfig()
+        dataset = as_dataset(dataset)
         self.model = model
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self.loss = PCMLoss(model, action_weight=config.action_weight, dynamics_loss=config.dynamics_loss)
@@ -135,7 +76,7 @@ class WorldModelTrainer:
         self.train_data = train_set.episodes(range(train_set.num_episodes)).to(device)
         self.holdout_data = holdout_set.episodes(range(holdout_set.num_episodes)).to(device)
         self.train_lengths = self.train_data.get(MASK).sum(-1)
-        self.data_fingerprint = [int(dataset.num_episodes), int(self.train_lengths.sum())]
+        self.data_fingerprint = data_fingerprint(dataset)
         self.generator = torch.Generator().manual_seed(config.seed)
         self.updates = 0
         self.best_score = math.inf
@@ -163,24 +104,30 @@ class WorldModelTrainer:
         bar = tqdm(total=c.max_updates, initial=self.updates, disable=not c.progress,
                    desc="train " + ("PCM" if self.model.policy_conditioned else "PAM"), unit="upd")
         stopped_early = False
-        try:
-            while self.updates < c.max_updates:
-                losses = self._update()
-                bar.update(1)
-                if self.updates % 50 == 0:
-                    self._log({f"train/{k}": v.item() for k, v in losses.items()
-                               if isinstance(v, torch.Tensor) and v.ndim == 0})
-                    bar.set_postfix(loss=f"{total_loss(losses).item():.3f}",
-                                    best_holdout="-" if math.isinf(self.best_score) else f"{self.best_score:.4f}")
-                if self.updates % c.eval_every == 0 and self._evaluate():
-                    stopped_early = True
-                    break
-                if c.checkpoint_every and self.updates % c.checkpoint_every == 0:
-                    self.save_checkpoint()
-                if c.max_time_s is not None and time.perf_counter() - start > c.max_time_s:
-                    break
-        finally:
-            bar.close()
+        with _deferred_interrupt() as interrupted:
+            try:
+                while self.updates < c.max_updates:
+                    losses = self._update()
+                    bar.update(1)
+                    if self.updates % c.log_every == 0:
+                        self._log({f"train/{k}": v.item() for k, v in losses.items()
+                                   if isinstance(v, torch.Tensor) and v.ndim == 0})
+                        bar.set_postfix(loss=f"{total_loss(losses).item():.3f}",
+                                        best_holdout="-" if math.isinf(self.best_score) else f"{self.best_score:.4f}")
+                    if self.updates % c.eval_every == 0 and self._evaluate():
+                        stopped_early = True
+                        break
+                    if c.checkpoint_every and self.updates % c.checkpoint_every == 0:
+                        self.save_checkpoint()
+                    if interrupted():  # Ctrl-C: finish the update, keep a resumable checkpoint
+                        path = self.save_checkpoint()
+                        raise KeyboardInterrupt(
+                            f"training interrupted after update {self.updates}"
+                            + (f"; resume with the checkpoint {path}" if path else ""))
+                    if c.max_time_s is not None and time.perf_counter() - start > c.max_time_s:
+                        break
+            finally:
+                bar.close()
         if not stopped_early and self.updates % c.eval_every != 0:
             self._evaluate()
         self.save_checkpoint()
@@ -212,6 +159,12 @@ class WorldModelTrainer:
         t = time.perf_counter()
         losses = self.loss(chunk)
         loss = total_loss(losses)
+        if not bool(torch.isfinite(loss)):
+            raise FloatingPointError(
+                f"training diverged at update {self.updates + 1}: the loss is {loss.item()} "
+                f"(lr {self.config.lr}); nothing non-finite was saved; lower the learning rate or "
+                "check the data for extreme values"
+            )
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if self.config.grad_clip:
@@ -247,6 +200,11 @@ class WorldModelTrainer:
         t = time.perf_counter()
         score = self.holdout_error()
         self.time_in_eval += time.perf_counter() - t
+        if not math.isfinite(score):
+            raise FloatingPointError(
+                f"training diverged by update {self.updates}: the holdout error is {score}; "
+                "nothing non-finite was saved; lower the learning rate"
+            )
         self.history.append({"updates": self.updates, "holdout_mse": score})
         self._log({"holdout/dynamics_mse": score})
         if score < self.best_score:
@@ -261,7 +219,16 @@ class WorldModelTrainer:
 
     # ------------------------------------------------------------------ logging
     def _open_logger(self):
-        if self.logger is not None or self.config.logger is None or self.out_dir is None:
+        if self.logger is not None or self.config.logger is None:
+            return
+        if isinstance(self.config.logger, Logger):
+            self.logger = self.config.logger
+            return
+        if self.out_dir is None:
+            warnings.warn(
+                f"TrainingConfig.logger={self.config.logger!r} but the trainer has no out_dir, so "
+                "nothing is logged; pass out_dir= (logs go to out_dir/logs) or a "
+                "torchrl.record.loggers.Logger instance", stacklevel=3)
             return
         kwargs = {}
         if self.config.logger == "wandb":
@@ -270,6 +237,8 @@ class WorldModelTrainer:
                                       "project": "torchrl-pcm"}
         try:
             self.logger = get_logger(self.config.logger, str(self.out_dir / "logs"), "train", **kwargs)
+            if self.config.progress:
+                tqdm.write(f"logging ({self.config.logger}) to {self.out_dir / 'logs'}")
         except ImportError as err:
             extra = {"wandb": "pip install torchrl-pcm[wandb]", "tensorboard": "pip install tensorboard"}
             hint = extra.get(self.config.logger, "install it")
@@ -288,7 +257,8 @@ class WorldModelTrainer:
             "format": TRAINER_FORMAT,
             "model": self.model.checkpoint_dict(),
             "optimizer": self.optimizer.state_dict(),
-            "trainer_config": dataclasses.asdict(self.config),
+            "trainer_config": {**dataclasses.asdict(self.config),
+                               "logger": self.config.logger if isinstance(self.config.logger, str) else None},
             "updates": self.updates,
             "best_score": self.best_score,
             "best_state": self.best_state,
@@ -308,6 +278,7 @@ class WorldModelTrainer:
             if self.out_dir is None:
                 return None
             path = self.out_dir / "last.pt"
+        self.model.check_finite(f"update {self.updates}")
         return atomic_torch_save(self.state_dict(), path)
 
     @classmethod
@@ -325,8 +296,9 @@ class WorldModelTrainer:
         trainer = cls(model, dataset, config, out_dir=out_dir if out_dir is not None else Path(path).parent)
         if trainer.data_fingerprint != payload["data_fingerprint"]:
             raise ValueError(
-                f"{path} was trained on a different dataset (episodes, train transitions "
-                f"{payload['data_fingerprint']}, got {trainer.data_fingerprint})"
+                f"{path} was trained on a different dataset (content fingerprint "
+                f"{str(payload['data_fingerprint'])[:16]}..., this data "
+                f"{trainer.data_fingerprint[:16]}...); resume with the same data"
             )
         trainer.optimizer.load_state_dict(payload["optimizer"])
         trainer.updates = payload["updates"]
@@ -347,74 +319,45 @@ class WorldModelTrainer:
         return trainer
 
 
-def train(
-    dataset,
-    policy_conditioned: bool = True,
-    config: TrainingConfig | None = None,
-    out_dir: str | os.PathLike | None = None,
-    **model_overrides,
-) -> PolicyConditionedWorldModel:
-    """Build a world model sized to ``dataset``, train it and return it with its best weights.
+def as_dataset(data):
+    """A :class:`~torchrl_pcm.data.TrajectoryDataset` from a dataset, TensorDict or replay buffer."""
+    from torchrl.data import ReplayBuffer
 
-    Args:
-        dataset: a :class:`~torchrl_pcm.data.TrajectoryDataset`.
-        policy_conditioned: ``False`` trains PAM instead of PCM.
-        config: a :class:`TrainingConfig` (defaults suit 2 CPU cores).
-        out_dir: checkpoints and logs go here when given.
-        **model_overrides: fields of :class:`~torchrl_pcm.WorldModelConfig` (e.g. ``embedding_size``).
+    from torchrl_pcm.data import TrajectoryDataset
 
-    Examples:
-        >>> from torchrl_pcm.data import TrajectoryDataset, collect
-        >>> from torchrl_pcm.policies import RandomPolicy
-        >>> data = TrajectoryDataset(collect("Hopper-v5", {"rand": RandomPolicy(3, -1.0, 1.0, seed=0)},
-        ...                                  num_episodes=4, max_steps=20, progress=False))
-        >>> model = train(data, config=TrainingConfig(max_updates=2, logger=None, progress=False),
-        ...               hidden_size=16, encoder_hidden_size=8, embedding_size=4, decoder_hidden_size=16)
-        >>> model.env_id, model.initial_observations.shape
-        ('Hopper-v5', torch.Size([4, 11]))
-    """
-    config = config or TrainingConfig()
-    torch.manual_seed(config.seed)
-    model = build_model(dataset, policy_conditioned=policy_conditioned, **model_overrides)
-    return WorldModelTrainer(model, dataset, config, out_dir=out_dir).fit()
-
-
-def build_model(dataset, policy_conditioned: bool = True, **overrides) -> PolicyConditionedWorldModel:
-    """A :class:`PolicyConditionedWorldModel` with shapes, action bounds and statistics from ``dataset``."""
-    low, high = action_bounds(dataset)
-    config = WorldModelConfig(
-        obs_dim=dataset.obs_dim, act_dim=dataset.act_dim, policy_conditioned=policy_conditioned,
-        action_low=low, action_high=high, **overrides,
+    if isinstance(data, TrajectoryDataset):
+        return data
+    if isinstance(data, TensorDictBase):
+        return TrajectoryDataset(data)
+    if isinstance(data, ReplayBuffer):
+        return TrajectoryDataset.from_replay_buffer(data)
+    raise TypeError(
+        "training data must be a TrajectoryDataset, a TensorDict of transitions or a TorchRL "
+        f"ReplayBuffer, got {type(data).__name__}"
     )
-    model = PolicyConditionedWorldModel(config, stats=dataset.stats)
-    model.env_id = getattr(getattr(dataset, "info", None), "env_id", None)
-    model.initial_observations = dataset.initial_observations.clone()
-    return model
 
 
-def action_bounds(dataset) -> tuple[list[float], list[float]]:
-    """Action bounds for a dataset: its env's action space when known, else ``[-1, 1]`` if the data
-    lie inside it, else the data's own range."""
-    env_id = getattr(getattr(dataset, "info", None), "env_id", None)
-    if env_id:
-        return env_action_bounds(env_id)
-    actions = dataset.data.get("action")
-    low, high = actions.min(0).values, actions.max(0).values
-    if bool((low >= -1).all() and (high <= 1).all()):
-        return [-1.0] * dataset.act_dim, [1.0] * dataset.act_dim
-    return low.tolist(), high.tolist()
+def data_fingerprint(dataset) -> str:
+    """SHA-256 of a dataset's transitions (every tensor, in key order): resume checks it."""
+    h = hashlib.sha256()
+    data = dataset.data
+    for key in sorted(data.keys(True, True), key=str):
+        value = data.get(key)
+        if isinstance(value, torch.Tensor):
+            h.update(str(key).encode())
+            h.update(value.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
 
 
-_DEPRECATED = {"Trainer": "WorldModelTrainer", "TrainerConfig": "TrainingConfig"}
-
-
-def __getattr__(name):
-    # old names (they shadowed torchrl.trainers.Trainer) stay importable for one release
-    if name in _DEPRECATED:
-        import warnings
-
-        new = _DEPRECATED[name]
-        warnings.warn(f"torchrl_pcm.training.{name} is deprecated; use {new}", DeprecationWarning,
-                      stacklevel=2)
-        return globals()[new]
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+@contextlib.contextmanager
+def _deferred_interrupt():
+    """Hold Ctrl-C until the current update is complete, so the checkpoint is consistent."""
+    caught = []
+    if threading.current_thread() is not threading.main_thread():
+        yield lambda: False
+        return
+    previous = signal.signal(signal.SIGINT, lambda *_: caught.append(True))
+    try:
+        yield lambda: bool(caught)
+    finally:
+        signal.signal(signal.SIGINT, previous)

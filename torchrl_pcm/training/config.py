@@ -1,0 +1,77 @@
+"""Optimisation settings of a world-model training run."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from torchrl.record.loggers import Logger
+
+__all__ = ["TrainingConfig"]
+
+_LOGGERS = (None, "csv", "wandb", "tensorboard", "mlflow")
+
+
+@dataclasses.dataclass
+class TrainingConfig:
+    """Optimisation settings. The defaults suit a 2-core CPU: about 10 minutes for 200k transitions.
+
+    The paper trains with lr 1e-4 for tens of thousands of epochs; on a CPU that is out of reach,
+    so the default uses lr 1e-3 with early stopping: 4500 updates of 32 episodes x 50 steps (7.2M
+    transitions, about 36 passes over 200k) at the measured ~12k transitions/s of the paper's
+    architecture on one thread (``benchmarks/training_speed.py``). :meth:`gpu` gives a
+    larger-budget setting.
+
+    Args:
+        batch_episodes: episodes per batch (paper: 32).
+        chunk_len: truncated-BPTT chunk length; the encoder state is carried across chunks, so z_t
+            always depends on the whole history from the episode start (paper's code: 50).
+        lr, weight_decay, grad_clip: Adam settings and gradient-norm clipping.
+        max_updates: optimizer steps (one per chunk).
+        max_time_s: optional wall-clock budget; training stops after it.
+        eval_every: updates between holdout evaluations.
+        patience: holdout evaluations without improvement before stopping.
+        holdout_fraction: fraction of episodes held out (split by episode, seeded).
+        action_weight, dynamics_loss: passed to :class:`~torchrl_pcm.PCMLoss`.
+        checkpoint_every: updates between checkpoints (0: only at the end and at best scores).
+        seed: seeds the split, the batch sampling, dropout and the initial weights.
+        logger: ``"csv"``, ``"wandb"`` (offline unless WANDB_MODE says otherwise),
+            ``"tensorboard"``, ``"mlflow"``, any :class:`torchrl.record.loggers.Logger` instance,
+            or ``None``. A named logger writes under ``out_dir/logs``; without ``out_dir`` only
+            an instance logs (a warning says so).
+        log_every: updates between logged training losses (holdout scores are logged at every
+            evaluation).
+        progress: show a progress bar.
+    """
+
+    batch_episodes: int = 32
+    chunk_len: int = 50
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    grad_clip: float = 10.0
+    max_updates: int = 4500
+    max_time_s: float | None = None
+    eval_every: int = 200
+    patience: int = 8
+    holdout_fraction: float = 0.1
+    action_weight: float = 0.01
+    dynamics_loss: str = "nll"
+    checkpoint_every: int = 1000
+    seed: int = 0
+    logger: str | Logger | None = "csv"
+    log_every: int = 50
+    progress: bool = True
+
+    @classmethod
+    def gpu(cls, **overrides) -> TrainingConfig:
+        """A larger budget for a GPU: the paper's lr and far more updates."""
+        return cls(**{"lr": 3e-4, "max_updates": 100_000, "eval_every": 1000, "patience": 20, **overrides})
+
+    def __post_init__(self):
+        if not isinstance(self.logger, Logger) and self.logger not in _LOGGERS:
+            raise ValueError(f"TrainingConfig.logger must be one of {_LOGGERS} or a "
+                             f"torchrl.record.loggers.Logger, got {self.logger!r}")
+        for name in ("batch_episodes", "chunk_len", "max_updates", "eval_every", "patience", "log_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrainingConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if not 0.0 < self.holdout_fraction < 1.0:
+            raise ValueError(f"holdout_fraction must be in (0, 1), got {self.holdout_fraction}")
