@@ -150,3 +150,28 @@ def test_horizon_is_a_deprecated_alias_of_max_steps():
         old = evaluate(model, {"p": constant_policy(0.0)}, horizon=4, **kw)["p"]
     new = evaluate(model, {"p": constant_policy(0.0)}, max_steps=4, **kw)["p"]
     assert old.lengths == new.lengths == [4, 4] and old.returns == new.returns
+
+
+def test_seeded_perturbations_are_rewound_so_estimates_do_not_depend_on_history():
+    from torchrl_pcm.policies import GaussianNoise
+
+    torch.manual_seed(0)
+    model = PolicyConditionedWorldModel(WorldModelConfig(OBS, ACT, hidden_size=16,
+                                                         encoder_hidden_size=8, embedding_size=4,
+                                                         decoder_hidden_size=16))
+    noisy = GaussianNoise(constant_policy(0.1), sigma=0.5, low=-1.0, high=1.0, seed=3)
+    kw = dict(num_rollouts=3, max_steps=10, initial_observations=starts(3), termination="none",
+              progress=False)
+    first = evaluate(model, {"n": noisy}, **kw)["n"].returns
+    evaluate(model, {"n": noisy, "c": constant_policy(0.3)}, **kw)  # advances the noise stream
+    assert evaluate(model, {"n": noisy}, **kw)["n"].returns == first
+
+
+def test_a_policy_emitting_nan_or_the_wrong_size_is_named():
+    model = known_model(1.0)
+    kw = dict(num_rollouts=2, max_steps=3, initial_observations=starts(2), progress=False)
+    with pytest.raises(ValueError, match="policy 'broken' wrote non-finite actions"):
+        evaluate(model, {"ok": constant_policy(0.0), "broken": constant_policy(float("nan"))}, **kw)
+    wide = TensorDictModule(nn.Linear(OBS, ACT + 2), ["observation"], ["action"])
+    with pytest.raises(ValueError, match=rf"policy 'wide' wrote actions of shape .*{ACT} dimensions"):
+        evaluate(model, {"wide": wide}, **kw)

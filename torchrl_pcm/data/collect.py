@@ -24,6 +24,7 @@ from tqdm.auto import tqdm
 from torchrl_pcm._deprecation import renamed_kwargs
 from torchrl_pcm.data.info import DatasetInfo
 from torchrl_pcm.keys import STEP_COUNT
+from torchrl_pcm.policies.perturbations import reset_policy_rng
 
 __all__ = ["collect", "collect_seeds"]
 
@@ -65,15 +66,6 @@ def _check_policies(policies) -> list[tuple[str, object]]:
     return [(str(k), v) for k, v in policies.items()]
 
 
-def _reset_policy_rng(policy) -> None:
-    """Rewind seeded random policies (modules with ``reset_rng()``, e.g. the package's
-    perturbations) to their own seed, so that the same call gives the same data."""
-    mods = policy.modules() if isinstance(policy, torch.nn.Module) else [policy]
-    for m in mods:
-        if callable(getattr(m, "reset_rng", None)):
-            m.reset_rng()
-
-
 def _run_episodes(
     env,
     policy,
@@ -89,7 +81,7 @@ def _run_episodes(
     """
     B = env.batch_size[0]
     n = len(seeds)
-    _reset_policy_rng(policy)
+    reset_policy_rng(policy)
     if max_steps < 1:
         raise ValueError(f"max_steps must be >= 1, got {max_steps}")
     # Rows with nothing left to run still step (the vector env steps all rows); they get these

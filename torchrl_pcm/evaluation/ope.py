@@ -20,6 +20,7 @@ from torchrl_pcm.envs.pcm_env import PCMEnv, as_initial_observations
 from torchrl_pcm.evaluation.results import ValueEstimate
 from torchrl_pcm.evaluation.returns import discounted_return
 from torchrl_pcm.keys import DEFAULT_GAMMA, NONFINITE
+from torchrl_pcm.policies.perturbations import reset_policy_rng
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
 __all__ = ["evaluate", "rollout_returns", "starting_observations"]
@@ -220,6 +221,9 @@ def evaluate(
         with torch.random.fork_rng(devices=devices), explore, torch.no_grad():
             for name in names:
                 check_policy_output(name, policies[name], base, starts)
+                # seeded perturbations start from their own seed: an estimate never depends on
+                # what ran before it
+                reset_policy_rng(policies[name])
             torch.manual_seed(seed)
             for chunk in chunks:
                 start = env.reset(TensorDict({"observation": starts.repeat(len(chunk), 1)},

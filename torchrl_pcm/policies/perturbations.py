@@ -17,7 +17,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-__all__ = ["GaussianNoise", "EpsilonRandom", "ParameterNoise", "RandomPolicy", "ZeroPolicy"]
+__all__ = ["GaussianNoise", "EpsilonRandom", "ParameterNoise", "RandomPolicy", "ZeroPolicy", "reset_policy_rng"]
 
 
 def _check_number(name: str, value, low=None, high=None) -> float:
@@ -301,3 +301,23 @@ class ZeroPolicy(TensorDictModuleBase):
 
     def extra_repr(self) -> str:
         return f"act_dim={self.act_dim}"
+
+
+def reset_policy_rng(policy) -> None:
+    """Rewind every seeded random part of ``policy`` (modules with ``reset_rng()``, e.g. the
+    perturbations here) to its own seed, so that the same call gives the same result.
+
+    ``collect``, ``true_value`` and ``evaluate`` call it before using a policy.
+
+    Examples:
+        >>> from torchrl_pcm.policies import RandomPolicy
+        >>> pol = RandomPolicy(2, seed=0)
+        >>> td = TensorDict({"observation": torch.zeros(3, 4)}, [3])
+        >>> a = pol(td.clone())["action"]; reset_policy_rng(pol)
+        >>> torch.equal(a, pol(td.clone())["action"])
+        True
+    """
+    mods = policy.modules() if isinstance(policy, torch.nn.Module) else [policy]
+    for m in mods:
+        if callable(getattr(m, "reset_rng", None)):
+            m.reset_rng()
