@@ -43,6 +43,28 @@ def test_every_point_carries_its_policy_number_and_the_key_names_it():
     assert ax.get_title() == "t"
 
 
+def test_labels_of_clustered_points_do_not_overlap_and_point_at_their_own_point():
+    # four policies within 4 of each other on the x axis, two estimates almost equal (seen in a
+    # real quickstart run: the labels used to overlap each other and the neighbouring points)
+    truth = dict(zip(NAMES, [92.6, 94.8, 93.6, 90.9]))
+    pcm, pam = dict(zip(NAMES, [68.7, 78.5, 82.8, 68.5])), dict(zip(NAMES, [62.1, 62.1, 51.4, 43.2]))
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    fig = estimates_figure(truth, {"PCM": _estimates(pcm), "PAM": _estimates(pam)})
+    renderer = FigureCanvasAgg(fig).get_renderer()
+    ax = fig.axes[0]
+    labels = list(ax.texts)
+    boxes = [t.get_window_extent(renderer) for t in labels]
+    for a in range(len(boxes)):
+        for b in range(a + 1, len(boxes)):
+            assert not boxes[a].overlaps(boxes[b]), (labels[a].get_text(), labels[b].get_text())
+    points = [ax.transData.transform(t.xy) for t in labels]
+    for t, box, own in zip(labels, boxes, points):
+        centre = ((box.x0 + box.x1) / 2, (box.y0 + box.y1) / 2)
+        dist = [math.dist(centre, p) for p in points]
+        assert t.arrow_patch is not None or min(dist) >= math.dist(centre, own) - 1.0, t.get_text()
+
+
 def test_plot_estimates_writes_a_png(tmp_path):
     out = plot_estimates(TRUTH, {"PCM": _estimates(PCM)}, tmp_path / "sub" / "estimates.png")
     assert out == tmp_path / "sub" / "estimates.png"

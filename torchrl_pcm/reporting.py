@@ -150,10 +150,11 @@ def estimates_figure(true_values: Mapping[str, float],
                      title: str = "Estimated vs true value"):
     """The figure :func:`plot_estimates` saves (a ``matplotlib.figure.Figure``, no pyplot state).
 
-    Every policy gets a number: each of its points is labelled with that number, its points
-    (one per model, all at its true value) are joined by a grey line that starts at the identity
-    line (the truth), and a key beside the axes lists number, name, true value and every model's
-    estimate. Points whose estimate is not finite are left out of the axes but listed in the key.
+    Every policy gets a number: each of its points is labelled with that number (placed so that
+    no two labels overlap and each is nearest its own point, else joined to it by a leader
+    line), its points (one per model, all at its true value) are joined by a grey line that
+    starts at the identity line (the truth), and a key beside the axes lists number, name, true
+    value and every model's estimate. Points whose estimate is not finite are left out of the axes but listed in the key.
 
     Examples:
         >>> est = ValueEstimate.from_returns("pi", [1.0, 3.0], [2.0, 4.0], [10, 10], gamma=0.99)
@@ -171,6 +172,7 @@ def estimates_figure(true_values: Mapping[str, float],
     ax, key_ax = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.4, 1.0]})
     colors = [f"C{i % 10}" for i in range(len(models))]
     finite = [v for v in true_values.values() if math.isfinite(v)]
+    points = []  # (label, x, y, colour, left first)
     for i, name in enumerate(names, start=1):
         x = true_values[name]
         ys = [estimates[m][name].value for m in models]
@@ -186,11 +188,8 @@ def estimates_figure(true_values: Mapping[str, float],
             high = r.ci_high - r.value if math.isfinite(r.ci_high) else 0.0
             ax.errorbar([x], [r.value], yerr=[[max(low, 0.0)], [max(high, 0.0)]],
                         fmt=_MARKERS[j % len(_MARKERS)], color=colors[j], capsize=3, zorder=3)
-            # alternate sides, so coinciding points of two models keep both labels readable
-            side = 1 if j % 2 == 0 else -1
-            ax.annotate(str(i), (x, r.value), xytext=(6 * side, 2 - 8 * (j // 2)),
-                        textcoords="offset points", ha="left" if side > 0 else "right",
-                        fontsize=8, color=colors[j], fontweight="bold", zorder=4)
+            # first choice: odd models label to the left, so coinciding points keep both labels
+            points.append((str(i), x, r.value, colors[j], j % 2 == 1))
     lo, hi = (min(finite), max(finite)) if finite else (0.0, 1.0)
     pad = 0.05 * (hi - lo or 1.0)
     ax.plot([lo - pad, hi + pad], [lo - pad, hi + pad], "k--", lw=1, zorder=0)
@@ -213,7 +212,62 @@ def estimates_figure(true_values: Mapping[str, float],
     key_ax.text(0.0, 1.0, "\n".join([header, *rows]), transform=key_ax.transAxes, va="top", ha="left",
                 family="monospace", fontsize=max(5.0, min(8.0, 520.0 / (len(header) + 8))))
     fig.tight_layout()
+    ax.set_xlim(ax.get_xlim())  # freeze the limits: the labels are placed in display space
+    ax.set_ylim(ax.get_ylim())
+    _place_labels(fig, ax, points)
     return fig
+
+
+def _place_labels(fig, ax, points, fontsize: float = 8.0) -> None:
+    """Annotate each point with its label where the label is unambiguous.
+
+    Greedy, in display space (points): try positions around the point, nearest first, and keep
+    the first whose box stays inside the axes, overlaps no marker and no label placed before,
+    and whose centre is closer to its own point than to any other. When no position passes, the
+    first free one far enough out is used with a leader line to the point; labels further out
+    than a marker's width always get one.
+    """
+    to_pt = 72.0 / fig.dpi
+    xy = [tuple(v * to_pt for v in ax.transData.transform((x, y))) for _, x, y, _, _ in points]
+    left, bottom, right, top = (v * to_pt for v in ax.bbox.extents)
+    markers = [(px - 4.0, py - 4.0, px + 4.0, py + 4.0) for px, py in xy]
+    placed: list[tuple[float, float, float, float]] = []
+
+    def overlaps(a, b):
+        return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
+
+    for k, (text, x, y, color, left_first) in enumerate(points):
+        px, py = xy[k]
+        w, h = 0.62 * fontsize * len(text) + 2.0, fontsize + 2.0
+        directions = [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (-1, 1), (1, -1), (-1, -1)]
+        if left_first:
+            directions = [(-dx, dy) for dx, dy in directions]
+        chosen = fallback = None
+        for radius in (4.0, 8.0, 13.0, 19.0, 27.0, 37.0):
+            for dx, dy in directions:
+                norm = math.hypot(dx, dy)
+                cx, cy = px + dx / norm * (radius + w / 2), py + dy / norm * (radius + h / 2)
+                box = (cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2)
+                if box[0] < left or box[2] > right or box[1] < bottom or box[3] > top:
+                    continue
+                if any(overlaps(box, b) for b in placed + markers):
+                    continue
+                own = math.hypot(px - cx, py - cy)
+                if all(math.hypot(qx - cx, qy - cy) >= own - 0.5 for qx, qy in xy):
+                    chosen = (cx, cy, box, radius)
+                    break
+                if fallback is None and radius >= 8.0:
+                    fallback = (cx, cy, box, radius)
+            if chosen:
+                break
+        leader = chosen is None or chosen[3] > 8.0
+        cx, cy, box, _ = chosen or fallback or (px + 4.0 + w / 2, py, (0.0, 0.0, 0.0, 0.0), 4.0)
+        placed.append(box)
+        ax.annotate(text, (x, y), xytext=(cx - px, cy - py), textcoords="offset points",
+                    ha="center", va="center", fontsize=fontsize, color=color, fontweight="bold",
+                    zorder=4, annotation_clip=False,
+                    arrowprops=dict(arrowstyle="-", color=color, lw=0.6, shrinkA=0.0, shrinkB=3.0)
+                    if leader else None)
 
 
 def plot_estimates(true_values: Mapping[str, float], estimates: Mapping[str, Mapping[str, ValueEstimate]],
