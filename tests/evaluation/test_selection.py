@@ -68,3 +68,14 @@ def test_select_from_precomputed_estimates_and_errors():
         "c", [2.0], [2.0], [1], 0.9)}, n_resamples=20)
     assert res.true_values["c"] == 2.0
     assert not math.isnan(res.metrics["absolute_error"])
+
+
+def test_policies_with_nonfinite_rollouts_rank_last_with_a_warning():
+    def est(name, value, bad=0):
+        return ValueEstimate.from_returns(name, [value, value], [value, value], [5, 5], 0.99,
+                                          num_nonfinite=bad)
+
+    estimates = {"real": est("real", -3.0), "blown": est("blown", 0.0, bad=2), "good": est("good", -1.0)}
+    with pytest.warns(UserWarning, match=r"\['blown'\].*ranked after"):
+        res = select(estimates)
+    assert res.names == ["good", "real", "blown"] and res.best == "good"

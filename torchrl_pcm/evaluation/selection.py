@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from collections.abc import Mapping, Sequence
 
 from torchrl_pcm.metrics import summarize
@@ -18,7 +19,7 @@ class SelectionResult:
 
     Attributes:
         ranking: ``[(name, ValueEstimate), ...]`` sorted by ``value``, descending (ties keep the
-            input order).
+            input order); policies whose rollouts hit a non-finite prediction come last.
         true_values: ``{name: true value}`` if given to :func:`select`.
         metrics: :func:`torchrl_pcm.metrics.summarize` of true values vs estimates
             (``regret@k``, ``rank_correlation`` (Spearman), ``absolute_error``, ...), if true
@@ -92,6 +93,10 @@ class SelectionResult:
         return "\n".join(lines)
 
 
+def _finite_or(value: float, default: float = -math.inf) -> float:
+    return value if math.isfinite(value) else default
+
+
 def _true_values(true_values: Mapping, names: Sequence[str]) -> dict[str, float]:
     if not isinstance(true_values, Mapping):
         raise TypeError(f"true_values must be a mapping name -> value, got {type(true_values).__name__}")
@@ -158,8 +163,15 @@ def select(
         estimates = evaluate(model_or_env, policies, **evaluate_kwargs)
     if not estimates:
         raise ValueError("no policies to select from")
-    order = sorted(range(len(estimates)), key=lambda i: -list(estimates.values())[i].value)
     items = list(estimates.items())
+    # a value cut short by a non-finite prediction is not comparable: such policies rank last
+    flagged = [str(n) for n, e in items if e.num_nonfinite > 0 or not math.isfinite(e.value)]
+    if flagged:
+        warnings.warn(
+            f"select: {flagged} had imagined rollouts stopped by non-finite model predictions "
+            "(see the non-finite column); they are ranked after every other policy", stacklevel=2)
+    order = sorted(range(len(items)), key=lambda i: (str(items[i][0]) in flagged,
+                                                     -_finite_or(items[i][1].value)))
     ranking = [(str(items[i][0]), items[i][1]) for i in order]
     truth = metrics = None
     if true_values is not None:
