@@ -7,8 +7,8 @@ import math
 import warnings
 from collections.abc import Mapping, Sequence
 
-from torchrl_pcm.metrics import summarize
 from torchrl_pcm.evaluation.results import ValueEstimate
+from torchrl_pcm.metrics import summarize
 
 __all__ = ["SelectionResult", "select"]
 
