@@ -45,7 +45,7 @@ def test_collect_then_train_pcm_and_pam(dataset_dir, tmp_path):
         assert model.policy_conditioned is conditioned and model.env_id == "Hopper-v5"
         obs = model.initial_observations[:2]
 
-        def predict(m):
+        def predict(m, obs=obs):
             td = TensorDict({"observation": obs, "action": torch.zeros(2, 3)}, [2])
             if m.policy_conditioned:
                 td.set("pcm", m.initial_state((2,)))
