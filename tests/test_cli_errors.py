@@ -217,8 +217,6 @@ def test_json_outputs_follow_the_umask(tmp_path):
     assert out.stat().st_mode & 0o777 == 0o640
 
 
-@pytest.mark.xfail(strict=True, reason="world_model.atomic_torch_save uses tempfile.mkstemp (mode 0600); "
-                                       "chmod the temporary file to 0o666 & ~umask before the rename")
 def test_model_files_follow_the_umask(dataset_dir, tmp_path):
     old = os.umask(0o027)
     try:
@@ -229,8 +227,6 @@ def test_model_files_follow_the_umask(dataset_dir, tmp_path):
     assert out.stat().st_mode & 0o777 == 0o640
 
 
-@pytest.mark.xfail(strict=True, reason="TrajectoryDataset.save (data/storage.py) builds the directory with "
-                                       "tempfile.mkdtemp (mode 0700); chmod it to 0o777 & ~umask before the rename")
 def test_dataset_directories_follow_the_umask(tmp_path):
     old = os.umask(0o027)
     try:

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import NamedTuple
@@ -23,6 +22,7 @@ from torch import nn
 from torch.nn import functional as F
 from torchrl.modules import TanhNormal
 
+from torchrl_pcm.fileio import atomic_torch_save, read_checkpoint
 from torchrl_pcm.keys import EMBEDDING, HIDDEN, TERMINATION_PROB
 from torchrl_pcm.nn import ResidualMLP, SoftClampedLogVar
 
@@ -409,38 +409,6 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
         if map_location is not None:
             model = model.to(map_location)
         return model
-
-
-def read_checkpoint(path: str | os.PathLike) -> dict:
-    """``torch.load`` with errors that name the file and the problem."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint file not found: {path}")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # torch raises many types for a damaged file
-        raise ValueError(f"{path} is corrupt or not a torchrl-pcm checkpoint: {err}") from err
-    if not isinstance(payload, dict):
-        raise ValueError(f"{path} is not a torchrl-pcm checkpoint (holds a {type(payload).__name__})")
-    return payload
-
-
-def atomic_torch_save(obj, path: str | os.PathLike) -> Path:
-    """``torch.save`` to a temporary file in the same folder, then rename over ``path``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
 
 
 def _as_vector(value, dim: int, name: str) -> torch.Tensor:

@@ -34,6 +34,7 @@ import torch
 
 from torchrl_pcm import keys
 from torchrl_pcm.data.info import DatasetInfo
+from torchrl_pcm.fileio import umask_mode
 
 __all__ = ["FORMAT", "load_dataset", "save_dataset"]
 
@@ -87,6 +88,7 @@ def save_dataset(dataset, directory: str | os.PathLike, overwrite: bool = False)
         raise FileExistsError(f"{target} is not empty; pass overwrite=True to replace it")
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.tmp-", dir=target.parent))
+    os.chmod(tmp, umask_mode(0o777))  # mkdtemp makes it 0700; a dataset gets the user's umask
     try:
         fields = {}
         for key in _FIELDS:

@@ -18,10 +18,11 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.record.loggers import Logger, get_logger
 from tqdm.auto import tqdm
 
+from torchrl_pcm.fileio import atomic_torch_save, read_checkpoint
 from torchrl_pcm.keys import MASK
 from torchrl_pcm.objectives import PCMLoss, total_loss
 from torchrl_pcm.training.config import TrainingConfig
-from torchrl_pcm.world_model import PolicyConditionedWorldModel, atomic_torch_save, read_checkpoint
+from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
 __all__ = ["WorldModelTrainer", "as_dataset", "data_fingerprint"]
 
