@@ -4,9 +4,16 @@
 MPC, start states). Batched envs are gymnasium ``SyncVectorEnv``\\ s with auto-reset disabled,
 so the caller resets finished rows with their own seeds and no episode ever sees auto-reset
 garbage.
+
+Envs are built with TorchRL's gymnasium backend and without ever importing the legacy ``gym``
+package (installed alongside, e.g. for d3rlpy), whose import prints an "unmaintained" banner
+(:func:`_gymnasium_only`).
 """
 
 from __future__ import annotations
+
+import contextlib
+import sys
 
 import torch
 
@@ -55,6 +62,31 @@ def _float32_obs(env):
     )
 
 
+@contextlib.contextmanager
+def _gymnasium_only():
+    """Build TorchRL gym envs with the gymnasium backend, the legacy ``gym`` left unimported.
+
+    ``set_gym_backend("gymnasium")`` picks TorchRL's gymnasium code paths, but two imports made
+    while a ``GymWrapper`` is built would still import ``gym`` when it is installed:
+    ``torchrl.envs.libs.utils`` (its pixel wrapper prefers ``gym``) and, through TorchRL's
+    batch check, ``stable_baselines3`` (``patch_gym`` tries ``import gym``). Both fall back to
+    gymnasium on ``ImportError``, so while the env is built ``sys.modules["gym"]`` is ``None``
+    (Python's way to make an import fail) unless ``gym`` was imported already; the entry is
+    removed afterwards, so a later ``import gym`` by the user works as usual.
+    """
+    from torchrl.envs.libs.gym import set_gym_backend
+
+    block = "gym" not in sys.modules
+    if block:
+        sys.modules["gym"] = None
+    try:
+        with set_gym_backend("gymnasium"):
+            yield
+    finally:
+        if block and sys.modules.get("gym", 0) is None:
+            del sys.modules["gym"]
+
+
 def _vector_env(env_id: str, num_envs: int, device):
     """Batched TorchRL env over a ``SyncVectorEnv`` with auto-reset disabled, float32 obs."""
     import gymnasium as gym
@@ -64,7 +96,8 @@ def _vector_env(env_id: str, num_envs: int, device):
         [lambda: _float32_obs(gym.make(env_id)) for _ in range(num_envs)],
         autoreset_mode=gym.vector.AutoresetMode.DISABLED,
     )
-    return GymWrapper(venv, device=device)
+    with _gymnasium_only():
+        return GymWrapper(venv, device=device)
 
 
 def make_env(env_id: str, num_envs: int = 1, device: str | torch.device = "cpu", seed: int | None = None):
@@ -92,7 +125,8 @@ def make_env(env_id: str, num_envs: int = 1, device: str | torch.device = "cpu",
     if num_envs < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
     if num_envs == 1:
-        env = TransformedEnv(GymEnv(env_id, device=device), DoubleToFloat())
+        with _gymnasium_only():
+            env = TransformedEnv(GymEnv(env_id, device=device), DoubleToFloat())
     else:
         env = _vector_env(env_id, num_envs, device)
     if seed is not None:
