@@ -296,8 +296,6 @@ def test_a_bug_is_not_swallowed(monkeypatch):
 
 
 # ---------------------------------------------------------------------------- policy specs
-@pytest.mark.xfail(strict=True, reason="policies/spec.py takes @NAME only when NAME has no '+' "
-                                       "(_NAME_RE excludes it), so the name is parsed as a perturbation")
 def test_at_name_is_taken_whole(tmp_path):
     out = tmp_path / "truth.json"
     assert main([*FAST_TRUTH, "--policy", "builtin:hopper_ars_010+gauss=0.3@ars+gauss=0.3",

@@ -137,3 +137,16 @@ def test_env_mismatch(hopper_file):
 def test_help_mentions_every_form():
     for token in ("builtin:", "random", "zero", ".pt", "sb3:", "gauss=", "eps=", "param=", "seed=", "@NAME"):
         assert token in POLICY_SPEC_HELP
+
+
+def test_at_name_is_taken_whole(tmp_path):
+    # the name the package derives by default ("ppo+gauss=0.3") is a valid @NAME, '+' and all
+    path = write_policy(tmp_path, name="ppo", obs_dim=11, act_dim=3, env_id=ENV)
+    derived, plain = make_policy(f"{path}+gauss=0.3", ENV)
+    assert parse_policy_spec(f"{path}+gauss=0.3@{derived}") == (str(path), [("gauss", 0.3, 0)], derived)
+    name, named = make_policy(f"{path}+gauss=0.3@{derived}", ENV)
+    assert name == derived == "ppo+gauss=0.3"
+    obs = torch.randn(20, 11)
+    assert torch.equal(act(named, obs), act(plain, obs))
+    # every piece after the last '@' belongs to the name, perturbation-like or not
+    assert parse_policy_spec("zero+eps=0.1@a+b,c=1")[2] == "a+b,c=1"

@@ -120,3 +120,52 @@ def test_cli_policy_factory(saved_actor, tmp_path):
                "--episodes", "1", "--max-steps", "20", "--quiet", "--json", str(out))
     assert res.returncode == 0, res.stderr
     assert json.loads(out.read_text())["actor"]["lengths"][0] >= 1
+
+
+def test_a_pt_path_with_commas(tmp_path):
+    # only ",factory=" splits a PATH.pt spec: commas elsewhere belong to the path
+    torch.manual_seed(5)
+    actor = _factories.make_actor()
+    folder = tmp_path / "run,seed=1"
+    folder.mkdir()
+    path = folder / "actor,final.pt"
+    torch.save(actor.state_dict(), path)
+    obs = torch.randn(6, 11)
+    name, policy = make_policy(f"{path},factory={FACTORY}", "Hopper-v5")
+    assert name == "actor,final" and torch.equal(_act(policy, obs), _act(actor, obs))
+    name, policy = make_policy(f"{path}+param=0@a", "Hopper-v5", factory=FACTORY)
+    assert name == "a" and torch.equal(_act(policy, obs), _act(actor, obs))
+    torch.save(nn.Linear(11, 3), folder / "whole,1.pt")  # a whole module: no factory at all
+    name, policy = make_policy(str(folder / "whole,1.pt"), "Hopper-v5")
+    assert name == "whole,1" and policy(TensorDict(observation=obs, batch_size=[6]))["action"].shape == (6, 3)
+    with pytest.raises(ValueError, match="unexpected 'seed=2' after factory="):
+        make_policy(f"{path},factory={FACTORY},seed=2", "Hopper-v5")
+
+
+def _random_bytes(seed: int, header: bytes = b"") -> bytes:
+    import random
+
+    rng = random.Random(seed)
+    data = bytes(rng.randrange(256) for _ in range(512))
+    return header + data[len(header):]
+
+
+# random bytes, and random bytes behind the legacy torch.save header (b"\x80\x02", a pickle of
+# protocol 2): these seeds make torch.load raise UnpicklingError, ValueError, IndexError,
+# OverflowError and UnicodeDecodeError (the CLI used to show a traceback for some of them)
+RANDOM_FILES = [(seed, b"") for seed in (0, 8, 15, 33)] + [(seed, b"\x80\x02") for seed in (0, 1, 6, 33, 42)]
+
+
+@pytest.mark.parametrize("seed,header", RANDOM_FILES, ids=[f"{h.hex() or 'raw'}-{s}" for s, h in RANDOM_FILES])
+def test_a_pt_of_random_bytes_is_one_clear_line(seed, header, tmp_path, capsys):
+    from torchrl_pcm.cli import main
+
+    path = tmp_path / "random.pt"
+    path.write_bytes(_random_bytes(seed, header))
+    for spec in (str(path), f"{path},factory={FACTORY}"):
+        rc = main(["true-value", "--env", "Hopper-v5", "--policy", spec, "--episodes", "1", "--max-steps", "5",
+                   "--quiet"])
+        err = capsys.readouterr().err
+        lines = [line for line in err.splitlines() if line.strip()]
+        assert rc == 2 and len(lines) == 1 and "Traceback" not in err, err
+        assert str(path) in lines[0] and "corrupt or not a torch.save file" in lines[0], lines[0]

@@ -37,13 +37,17 @@ Policy spec: SOURCE[+PERTURBATION[+...]][@NAME]
     gauss=SIGMA[,seed=S]   Gaussian action noise, clipped to the action bounds
     eps=EPSILON[,seed=S]   with probability EPSILON a uniform random action
     param=STD[,seed=S]     Gaussian noise on the weights (once)
-  @NAME                    the policy's name (default: derived from the spec, e.g. ppo+gauss=0.3)
+  @NAME                    the policy's name: all of the text after the last '@' (it may hold
+                           '+'; default: derived from the spec, e.g. ppo+gauss=0.3)
 Examples: builtin:hopper_ars_300+gauss=0.2,seed=1   ../shared/zoo/Hopper-v5/sac+eps=0.5@sac_eps
           sb3:../shared/sb3-zoo/ppo/Swimmer-v3_1   actor.pt,factory=my_pkg.nets:make_actor@actor
 """
 
 _PERTURBATIONS = {"gauss": "sigma", "eps": "epsilon", "param": "std"}
-_NAME_RE = re.compile(r"^[^/\\+@]+$")
+# @NAME is everything after the last '@' when that holds no path separator: a name may contain
+# '+' (the derived default, e.g. "ppo+gauss=0.3", is a valid @NAME); an '@' in a directory is not
+# a separator ("runs/a@b/ppo")
+_NAME_RE = re.compile(r"^[^/\\@]+$")
 
 
 def _number(text: str, what: str, spec: str) -> float:
@@ -145,11 +149,21 @@ def _source(source: str, env_id: str, spec: str, factory=None):
         zip_part, sep, vec = rest.partition(".zip:")
         module = load_sb3(zip_part + ".zip", vec or None) if sep else load_sb3(rest)
         return module, module.name
-    head, comma, tail = source.partition(",")
+    # PATH.pt[,factory=MODULE:FUNCTION]: split on ",factory=" only, so a PATH may hold commas
+    head, sep, tail = source.rpartition(",factory=")
+    if sep:
+        spec_factory, *rest = tail.split(",")
+        if rest:
+            raise ValueError(f"policy spec {spec!r}: unexpected {','.join(rest)!r} after factory=; "
+                             f"expected PATH.pt,factory=MODULE:FUNCTION")
+    else:
+        head, spec_factory = source, None
     path = Path(os.path.expanduser(head))
     if path.suffix in (".pt", ".pth"):
-        opts = _options(tail.split(","), spec, {"factory"}) if comma else {}
-        return load_policy(path, factory=opts.get("factory") or factory, env_id=env_id), path.stem
+        return load_policy(path, factory=spec_factory or factory, env_id=env_id), path.stem
+    misspelt = re.search(r"\.pth?,([^/\\]*)$", source)
+    if misspelt and not Path(os.path.expanduser(source)).exists():
+        _options(misspelt.group(1).split(","), spec, {"factory"})  # e.g. ",factroy=": name it
     path = Path(os.path.expanduser(source))
     json_path, _ = resolve_policy_paths(path)
     if not json_path.is_file():

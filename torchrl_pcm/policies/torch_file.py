@@ -13,6 +13,7 @@ import importlib
 import inspect
 import os
 import pickle
+import zipfile
 from collections.abc import Callable
 from pathlib import Path
 
@@ -87,6 +88,35 @@ def _as_policy(obj, where: str) -> TensorDictModuleBase:
     raise ValueError(f"{where}: expected a TensorDictModuleBase or nn.Module, got {type(obj).__name__}")
 
 
+def _looks_like_torch_save(path: Path) -> bool:
+    """A ``torch.save`` file is a zip archive (the default format) or a pickle stream (the legacy
+    ``_use_new_zipfile_serialization=False`` format: the PROTO opcode, protocol 2 to 5).
+
+    Checked before unpickling anything, so that a file of random bytes is refused with one
+    clear message instead of whatever exception (or code) its bytes happen to trigger."""
+    if zipfile.is_zipfile(path):
+        return True
+    with open(path, "rb") as f:
+        head = f.read(2)
+    return len(head) == 2 and head[0] == 0x80 and 2 <= head[1] <= 5
+
+
+def _reason(err: BaseException) -> str:
+    """The first line of what went wrong; for torch's weights-only errors, the unpickler's own
+    message (torch wraps it in advice to retry with ``weights_only=False``, wrong for a damaged file)."""
+    text = str(err)
+    if text.startswith("Weights only load failed"):
+        text = text.split("Check the documentation of torch.load")[0]
+        marker = "WeightsUnpickler error:"
+        text = text.rsplit(marker, 1)[-1] if marker in text else text.rstrip().rsplit("\n\n", 1)[-1]
+    lines = [line.strip() for line in text.strip().splitlines() if line.strip()]
+    return lines[0] if lines else ""
+
+
+def _corrupt(path: Path, err: BaseException) -> ValueError:
+    return ValueError(f"{path} is corrupt or not a torch.save file ({type(err).__name__}: {_reason(err)})")
+
+
 def load_torch_policy(path: str | os.PathLike, factory: str | Callable | None = None,
                       env_id: str | None = None) -> TensorDictModuleBase:
     """Load a ``torch.save`` policy file.
@@ -123,10 +153,15 @@ def load_torch_policy(path: str | os.PathLike, factory: str | Callable | None = 
     path = Path(os.path.expanduser(str(path)))
     if not path.is_file():
         raise FileNotFoundError(f"policy file not found: {path}")
+    if not _looks_like_torch_save(path):
+        raise ValueError(f"{path} is corrupt or not a torch.save file (neither a zip archive nor a pickle)")
+    refused = None
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError:
-        obj = None  # not plain tensors: a pickled module (or something else)
+    except pickle.UnpicklingError as err:
+        obj, refused = None, err  # not plain tensors: a pickled module (or a damaged file, found below)
+    except Exception as err:  # noqa: BLE001 - a damaged file raises IndexError, EOFError, RuntimeError, ...
+        raise _corrupt(path, err) from err
     if isinstance(obj, dict) and _is_state_dict(obj.get("state_dict")):
         obj = obj["state_dict"]
     if _is_state_dict(obj):
@@ -149,9 +184,18 @@ def load_torch_policy(path: str | os.PathLike, factory: str | Callable | None = 
         raise ValueError(f"{path}: expected a state_dict or a torch.save'd module, got {type(obj).__name__}")
     else:
         if factory is not None:
+            # torch names the classes a pickled module needs; anything else is a damaged file
+            if not any(k in str(refused) for k in ("not an allowed global", "is blocked")):
+                raise _corrupt(path, refused)
             raise ValueError(f"{path} holds a whole pickled module, not a state_dict: drop the factory")
         # a whole module: unpickling runs code from the file (trusted files only)
-        policy = _as_policy(torch.load(path, map_location="cpu", weights_only=False), str(path))
+        try:
+            obj = torch.load(path, map_location="cpu", weights_only=False)
+        except (ImportError, AttributeError):
+            raise  # the code that defined the pickled module is missing: the message names it
+        except Exception as err:  # noqa: BLE001 - a damaged file raises many types
+            raise _corrupt(path, err) from err
+        policy = _as_policy(obj, str(path))
     if not hasattr(policy, "name"):
         policy.name = path.stem
     policy.path = str(path)
