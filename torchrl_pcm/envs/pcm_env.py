@@ -23,44 +23,22 @@ from ``"next"`` to the root, and the resettable part also in ``state_spec``, so 
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs.model_based import ModelBasedEnvBase
 
+from torchrl_pcm.envs.driver import _as_size, lean_rollout
+from torchrl_pcm.envs.starts import as_initial_observations
 from torchrl_pcm.envs.step import ImaginedStep
-from torchrl_pcm.keys import ACTION, IS_INIT, NONFINITE, OBSERVATION, STEP_COUNT
+from torchrl_pcm.keys import EMBEDDING, HIDDEN, IS_INIT, OBSERVATION, STEP_COUNT
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
-__all__ = ["PCMEnv", "observations_from_env"]
-
-# keys of the root state that a rollout record keeps when the encoder state is dropped
-_ENCODER_KEYS = (("pcm", "hidden"), ("pcm", "embedding"))
+__all__ = ["PCMEnv"]
 
 
-def as_initial_observations(initial_observations, obs_dim: int):
-    """``(tensor [E, obs_dim] or None, env_id or None)`` from a tensor or a TrajectoryDataset."""
-    if initial_observations is None:
-        return None, None
-    env_id = None
-    if hasattr(initial_observations, "initial_observations") and not isinstance(
-        initial_observations, torch.Tensor
-    ):
-        info = getattr(initial_observations, "info", None)
-        env_id = getattr(info, "env_id", None)
-        initial_observations = initial_observations.initial_observations
-    obs = torch.as_tensor(initial_observations, dtype=torch.float32)
-    if obs.ndim != 2 or obs.shape[-1] != obs_dim or obs.shape[0] == 0:
-        raise ValueError(
-            f"initial_observations must have shape [E, {obs_dim}] with E >= 1 (the model's "
-            f"obs_dim), got {list(obs.shape)}"
-        )
-    if not bool(torch.isfinite(obs).all()):
-        raise ValueError("initial_observations contain NaN or inf values")
-    return obs, env_id
 
 
 class PCMEnv(ModelBasedEnvBase):
@@ -296,7 +274,7 @@ class PCMEnv(ModelBasedEnvBase):
         if not bool(torch.isfinite(obs).all()):
             raise ValueError("reset: 'observation' contains NaN or inf")
         state = None
-        if m.policy_conditioned and all(k in tensordict.keys(True) for k in _ENCODER_KEYS):
+        if m.policy_conditioned and all(k in tensordict.keys(True) for k in (HIDDEN, EMBEDDING)):
             state = tensordict.get("pcm")
         return self.step_module.reset_state(obs, state, tensordict.get(STEP_COUNT, None))
 
@@ -351,145 +329,6 @@ class PCMEnv(ModelBasedEnvBase):
             >>> value.shape, lengths.tolist() == [50] * 8
             (torch.Size([8]), True)
         """
-        if (policy is None) == (actions is None):
-            raise ValueError("lean_rollout: pass exactly one of policy and actions")
-        if max_steps is None:
-            if actions is None:
-                raise ValueError("lean_rollout: max_steps is required with a policy")
-            max_steps = actions.shape[-2]
-        if tensordict is None:
-            tensordict = self.reset(batch_size=_as_size(batch_size if batch_size is not None else ()))
-        shape = tensordict.batch_size
-        if actions is not None and (actions.shape[:-2] != shape or actions.shape[-2] < max_steps):
-            raise ValueError(
-                f"lean_rollout: actions must be [{', '.join(map(str, shape))}, >= {max_steps}, "
-                f"act_dim], got {list(actions.shape)}"
-            )
-        act = _PolicyCaller(policy, shape, tensordict) if actions is None else None
-        step = self.step_module
-        state_keys = list(self.state_spec.keys(True, True)) + [IS_INIT, NONFINITE, "done",
-                                                              "terminated", "truncated"]
-        start = tensordict.select(*state_keys, strict=False).to(self.device)
-        # entries the start lacks (e.g. only observation and encoder state given) start fresh
-        td = step.reset_state(start.get(OBSERVATION)).update(start)
-        alive = ~td.get("done").squeeze(-1)
-        records = []
-        for t in range(max_steps):
-            td.set(ACTION, actions[..., t, :] if act is None else act(td))
-            nxt = step(td.clone(recurse=False))
-            del nxt[ACTION]
-            if not bool(alive.all()):  # finished rows are absorbing
-                frozen = nxt.clone(recurse=False).update(
-                    td.select(*state_keys, strict=False).exclude(IS_INIT))
-                frozen.set("reward", torch.zeros_like(nxt.get("reward")))
-                frozen.set(NONFINITE, torch.zeros_like(nxt.get(NONFINITE)))
-                nxt = nxt.where(alive, frozen)
-            alive = alive & ~nxt.get("done").squeeze(-1)
-            record = td
-            td = nxt.clone(recurse=False)
-            del td["reward"]
-            record.set("next", nxt)
-            if not keep_hidden and self.model.policy_conditioned:
-                for key in _ENCODER_KEYS:  # in place: these tensordicts are ours
-                    del record[key]
-                    del nxt[key]
-            records.append(record)
-            if callback is not None:
-                callback(t)
-            if break_when_all_done and not bool(alive.any()):
-                break
-        return torch.stack(records, len(shape))
-
-
-class _PolicyCaller:
-    """Calls one policy, or ``P`` policies on equal row slices, on the rollout's root state."""
-
-    def __init__(self, policy, shape: torch.Size, start: TensorDictBase):
-        policies = list(policy) if isinstance(policy, Sequence) else [policy]
-        if len(policies) > 1 and (len(shape) != 1 or shape[0] % len(policies) != 0):
-            raise ValueError(
-                f"with {len(policies)} policies the start tensordict must be 1-D with a "
-                f"multiple of {len(policies)} rows, got batch {list(shape)}"
-            )
-        n = shape[0] // len(policies) if len(policies) > 1 else None
-        self.slices = [slice(p * n, (p + 1) * n) for p in range(len(policies))] if n else [None]
-        self.policies = policies
-        self.fast = [_plain_observation_module(p) for p in policies]
-        # a policy's own keys in the start (e.g. a recurrent primer's state) reach its first call
-        env_keys = {OBSERVATION, ACTION, "next", "done", "terminated", "truncated", IS_INIT,
-                    STEP_COUNT, "pcm", "_reset", "_step"}
-        extra = start.exclude(*env_keys)
-        self.carry = [extra if s is None else extra[s] for s in self.slices]
-
-    def __call__(self, td: TensorDictBase) -> torch.Tensor:
-        out = []
-        for p, (policy, s) in enumerate(zip(self.policies, self.slices)):
-            if self.fast[p] is not None:
-                out.append(self.fast[p](td.get(OBSERVATION) if s is None else td.get(OBSERVATION)[s]))
-                continue
-            sub = (td if s is None else td[s]).clone(recurse=False).exclude(NONFINITE)
-            sub.update(self.carry[p])
-            sub = policy(sub)
-            out.append(sub.get(ACTION))
-            nxt = sub.get("next", None)
-            if nxt is not None:  # recurrent policies write their next state under "next"
-                self.carry[p] = self.carry[p].clone(recurse=False).update(nxt)
-        return out[0] if len(out) == 1 else torch.cat(out, 0)
-
-
-def _plain_observation_module(policy):
-    """``policy.module`` if ``policy`` is a plain ``TensorDictModule`` mapping observation -> action.
-
-    Calling the inner module directly skips TensorDictModule's per-call overhead (tensordict
-    0.14 routes every output through ``TensorDict.from_any``, ~0.1-0.4 ms per call) and computes
-    exactly the same action. Anything else (subclasses, probabilistic or recurrent policies,
-    other keys) is called through its TensorDict interface.
-    """
-    if type(policy) is not TensorDictModule:
-        return None
-    if policy.method is not None or getattr(policy, "_kwargs", None) is not None:
-        return None
-    if list(policy.in_keys) != ["observation"] or list(policy.out_keys) != ["action"]:
-        return None
-    if policy.method_kwargs:
-        return None
-    return policy.module
-
-
-def _as_size(batch_size) -> torch.Size:
-    if isinstance(batch_size, int):
-        return torch.Size([batch_size])
-    return torch.Size(batch_size)
-
-
-def observations_from_env(env, num: int, seed: int = 0) -> torch.Tensor:
-    """Initial observations ``[num, obs_dim]`` from ``num`` seeded resets of a real TorchRL env.
-
-    The recipe for PCM rollouts that start where the simulator starts (as the paper's reference
-    code did) instead of at dataset episode starts: pass the result as ``initial_observations``
-    or as ``"observation"`` with ``set_state=True``.
-
-    Args:
-        env: a TorchRL env with batch size ``[]`` or ``[k]`` (e.g. ``torchrl_pcm.envs.make_env``).
-        num: number of observations.
-        seed: reset ``i`` of a batch-``[]`` env uses seed ``seed + i``.
-
-    Examples:
-        >>> from torchrl_pcm.envs import make_env
-        >>> from torchrl_pcm.world_model import PolicyConditionedWorldModel, WorldModelConfig
-        >>> starts = observations_from_env(make_env("Hopper-v5"), 10)
-        >>> env = PCMEnv(PolicyConditionedWorldModel(WorldModelConfig(obs_dim=11, act_dim=3)),
-        ...              starts, env_id="Hopper-v5")
-        >>> starts.shape, env.termination
-        (torch.Size([10, 11]), 'rule')
-    """
-    out = []
-    count = 0
-    i = 0
-    while count < num:
-        env.set_seed(int(seed) + i)
-        obs = env.reset().get("observation").reshape(-1, env.observation_spec["observation"].shape[-1])
-        out.append(obs.to(torch.float32))
-        count += obs.shape[0]
-        i += obs.shape[0]
-    return torch.cat(out, 0)[:num].cpu()
+        return lean_rollout(self, policy, max_steps, tensordict, actions=actions,
+                            batch_size=batch_size, break_when_all_done=break_when_all_done,
+                            keep_hidden=keep_hidden, callback=callback)

@@ -16,7 +16,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import set_exploration_type
 
-from torchrl_pcm.envs.pcm_env import PCMEnv, as_initial_observations
+from torchrl_pcm.envs.pcm_env import PCMEnv
+from torchrl_pcm.envs.starts import as_initial_observations
 from torchrl_pcm.evaluation.results import ValueEstimate
 from torchrl_pcm.evaluation.returns import discounted_return
 from torchrl_pcm.keys import DEFAULT_GAMMA, NONFINITE
