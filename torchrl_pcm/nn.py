@@ -95,3 +95,24 @@ class SoftClampedLogVar(nn.Module):
 
     def penalty(self) -> torch.Tensor:
         return self.max_logvar.sum() - self.min_logvar.sum()
+
+
+class PolicyEncoder(nn.Module):
+    """GRU over ``(normalised s_{t-1}, a_{t-1})`` with a residual connection and LayerNorm.
+
+    Hidden states are ``[N, layers, H]`` (TorchRL's layout); the transpose to ``nn.GRU``'s
+    ``[layers, N, H]`` happens here and nowhere else.
+    """
+
+    def __init__(self, in_dim: int, hidden_size: int, num_layers: int, embedding_size: int):
+        super().__init__()
+        self.input_layer = nn.Linear(in_dim, hidden_size)
+        self.gru = nn.GRU(hidden_size, hidden_size, num_layers, batch_first=True)
+        self.norm = nn.LayerNorm(hidden_size)
+        self.output_layer = nn.Linear(hidden_size, embedding_size)
+
+    def forward(self, inputs: torch.Tensor, hidden: torch.Tensor):
+        """inputs ``[N, T, in_dim]``, hidden ``[N, layers, H]`` -> z ``[N, T, E]``, last hidden ``[N, layers, H]``."""
+        e = F.silu(self.input_layer(inputs))
+        g, last = self.gru(e, hidden.transpose(0, 1).contiguous())
+        return self.output_layer(self.norm(e + g)), last.transpose(0, 1)

@@ -18,13 +18,12 @@ from typing import NamedTuple
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torch import nn
 from torch.nn import functional as F
 from torchrl.modules import TanhNormal
 
 from torchrl_pcm.fileio import atomic_torch_save, read_checkpoint
 from torchrl_pcm.keys import EMBEDDING, HIDDEN, TERMINATION_PROB
-from torchrl_pcm.nn import ResidualMLP, SoftClampedLogVar
+from torchrl_pcm.nn import PolicyEncoder, ResidualMLP, SoftClampedLogVar
 
 CHECKPOINT_FORMAT = "torchrl-pcm/world-model"
 CHECKPOINT_VERSION = 1
@@ -79,27 +78,6 @@ class DynamicsPrediction(NamedTuple):
     loc: torch.Tensor
     logvar: torch.Tensor
     termination_logit: torch.Tensor | None
-
-
-class PolicyEncoder(nn.Module):
-    """GRU over ``(normalised s_{t-1}, a_{t-1})`` with a residual connection and LayerNorm.
-
-    Hidden states are ``[N, layers, H]`` (TorchRL's layout); the transpose to ``nn.GRU``'s
-    ``[layers, N, H]`` happens here and nowhere else.
-    """
-
-    def __init__(self, in_dim: int, hidden_size: int, num_layers: int, embedding_size: int):
-        super().__init__()
-        self.input_layer = nn.Linear(in_dim, hidden_size)
-        self.gru = nn.GRU(hidden_size, hidden_size, num_layers, batch_first=True)
-        self.norm = nn.LayerNorm(hidden_size)
-        self.output_layer = nn.Linear(hidden_size, embedding_size)
-
-    def forward(self, inputs: torch.Tensor, hidden: torch.Tensor):
-        """inputs ``[N, T, in_dim]``, hidden ``[N, layers, H]`` -> z ``[N, T, E]``, last hidden ``[N, layers, H]``."""
-        e = F.silu(self.input_layer(inputs))
-        g, last = self.gru(e, hidden.transpose(0, 1).contiguous())
-        return self.output_layer(self.norm(e + g)), last.transpose(0, 1)
 
 
 class PolicyConditionedWorldModel(TensorDictModuleBase):
