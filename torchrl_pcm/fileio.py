@@ -13,7 +13,13 @@ __all__ = ["atomic_torch_save", "atomic_write", "read_checkpoint", "umask_mode"]
 
 
 def umask_mode(mode: int = 0o666) -> int:
-    """``mode`` masked by the process umask: what ``open``/``mkdir`` would create."""
+    """``mode`` masked by the process umask: what ``open``/``mkdir`` would create.
+
+    Examples:
+        >>> old = os.umask(0o027); mode = umask_mode(0o666); _ = os.umask(old)
+        >>> oct(mode)
+        '0o640'
+    """
     current = os.umask(0)
     os.umask(current)
     return mode & ~current
@@ -52,12 +58,29 @@ def atomic_write(path: str | os.PathLike, write: Callable[[object], None]) -> Pa
 
 
 def atomic_torch_save(obj, path: str | os.PathLike) -> Path:
-    """``torch.save`` through :func:`atomic_write`."""
+    """``torch.save`` through :func:`atomic_write`.
+
+    Examples:
+        >>> import tempfile
+        >>> path = atomic_torch_save({"w": torch.ones(2)}, Path(tempfile.mkdtemp()) / "c.pt")
+        >>> read_checkpoint(path)["w"].tolist()
+        [1.0, 1.0]
+    """
     return atomic_write(path, lambda f: torch.save(obj, f))
 
 
 def read_checkpoint(path: str | os.PathLike) -> dict:
-    """``torch.load(weights_only=True)`` with errors that name the file and the problem."""
+    """``torch.load(weights_only=True)`` with errors that name the file and the problem.
+
+    Examples:
+        >>> import tempfile
+        >>> bad = Path(tempfile.mkdtemp()) / "bad.pt"; _ = bad.write_bytes(b"not a checkpoint")
+        >>> try:
+        ...     read_checkpoint(bad)
+        ... except ValueError as err:
+        ...     print(str(err).startswith(f"{bad} is corrupt"))
+        True
+    """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint file not found: {path}")

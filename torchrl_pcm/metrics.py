@@ -50,7 +50,15 @@ _TIES = ("pessimistic", "optimistic", "first")
 
 
 class DegenerateMetricError(ValueError):
-    """The metric is undefined for these inputs (constant true values or constant estimates)."""
+    """The metric is undefined for these inputs (constant true values or constant estimates).
+
+    Examples:
+        >>> try:
+        ...     absolute_error([1.0, 1.0], [0.0, 2.0])
+        ... except DegenerateMetricError as err:
+        ...     print(type(err).__name__)
+        DegenerateMetricError
+    """
 
 
 def _to_numpy(x: Any, name: str) -> np.ndarray:

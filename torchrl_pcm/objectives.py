@@ -155,7 +155,13 @@ class PCMLoss(LossModule):
 
 
 def total_loss(losses: TensorDictBase) -> torch.Tensor:
-    """Sum of every ``loss_*`` entry."""
+    """Sum of every ``loss_*`` entry.
+
+    Examples:
+        >>> total_loss(TensorDict({"loss_a": torch.tensor(1.0), "loss_b": torch.tensor(2.0),
+        ...                        "dynamics_mse": torch.tensor(5.0)}, [])).item()
+        3.0
+    """
     return sum(v for key, v in losses.items() if isinstance(key, str) and key.startswith("loss_"))
 
 

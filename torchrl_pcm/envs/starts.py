@@ -8,7 +8,13 @@ __all__ = ["as_initial_observations", "observations_from_env"]
 
 
 def as_initial_observations(initial_observations, obs_dim: int):
-    """``(tensor [E, obs_dim] or None, env_id or None)`` from a tensor or a TrajectoryDataset."""
+    """``(tensor [E, obs_dim] or None, env_id or None)`` from a tensor or a TrajectoryDataset.
+
+    Examples:
+        >>> obs, env_id = as_initial_observations(torch.zeros(4, 3), obs_dim=3)
+        >>> obs.shape, env_id
+        (torch.Size([4, 3]), None)
+    """
     if initial_observations is None:
         return None, None
     env_id = None

@@ -47,6 +47,11 @@ class MPCRun:
         regrets: regret per evaluated step (module docstring), one list per episode; empty for
             the true dynamics or when regrets were not computed.
         seconds_per_action: mean wall time of one controller call.
+
+    Examples:
+        >>> run = MPCRun("pcm", episode_returns=[10.0, 20.0], regrets=[[1.0, 3.0]])
+        >>> run.mean_return, run.mean_regret
+        (15.0, 2.0)
     """
 
     name: str
@@ -67,7 +72,13 @@ class MPCRun:
 
 @dataclasses.dataclass
 class MPCComparison:
-    """What :func:`run_mpc_comparison` returns: settings plus one :class:`MPCRun` per model."""
+    """What :func:`run_mpc_comparison` returns: settings plus one :class:`MPCRun` per model.
+
+    Examples:
+        >>> res = MPCComparison("HalfCheetah-v5", {"steps": 2}, {"pcm": MPCRun("pcm", [1.5])})
+        >>> res.to_dict()["runs"]["pcm"]["mean_return"]
+        1.5
+    """
 
     env_id: str
     settings: dict

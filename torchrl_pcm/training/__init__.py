@@ -54,7 +54,17 @@ def train(
 
 
 def build_model(dataset, policy_conditioned: bool = True, **overrides) -> PolicyConditionedWorldModel:
-    """A :class:`PolicyConditionedWorldModel` with shapes, action bounds and statistics from ``dataset``."""
+    """A :class:`PolicyConditionedWorldModel` with shapes, action bounds and statistics from ``dataset``.
+
+    Examples:
+        >>> from torchrl_pcm.data import TrajectoryDataset, collect
+        >>> from torchrl_pcm.policies import ZeroPolicy
+        >>> data = TrajectoryDataset(collect("Hopper-v5", {"zero": ZeroPolicy(3)}, num_episodes=2,
+        ...                                  max_steps=10, progress=False))
+        >>> model = build_model(data, policy_conditioned=False, hidden_size=16)
+        >>> model.config.obs_dim, model.action_low.tolist(), model.env_id
+        (11, [-1.0, -1.0, -1.0], 'Hopper-v5')
+    """
     low, high = action_bounds(dataset)
     config = WorldModelConfig(
         obs_dim=dataset.obs_dim, act_dim=dataset.act_dim, policy_conditioned=policy_conditioned,

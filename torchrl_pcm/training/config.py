@@ -41,6 +41,12 @@ class TrainingConfig:
         log_every: updates between logged training losses (holdout scores are logged at every
             evaluation).
         progress: show a progress bar.
+
+    Examples:
+        >>> TrainingConfig(max_updates=100, lr=3e-4).max_updates
+        100
+        >>> TrainingConfig.gpu().max_updates
+        100000
     """
 
     batch_episodes: int = 32

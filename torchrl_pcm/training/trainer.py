@@ -321,7 +321,15 @@ class WorldModelTrainer:
 
 
 def as_dataset(data):
-    """A :class:`~torchrl_pcm.data.TrajectoryDataset` from a dataset, TensorDict or replay buffer."""
+    """A :class:`~torchrl_pcm.data.TrajectoryDataset` from a dataset, TensorDict or replay buffer.
+
+    Examples:
+        >>> from torchrl_pcm.data import collect
+        >>> from torchrl_pcm.policies import ZeroPolicy
+        >>> td = collect("Hopper-v5", {"zero": ZeroPolicy(3)}, num_episodes=2, max_steps=5, progress=False)
+        >>> as_dataset(td).num_episodes
+        2
+    """
     from torchrl.data import ReplayBuffer
 
     from torchrl_pcm.data import TrajectoryDataset
@@ -339,7 +347,16 @@ def as_dataset(data):
 
 
 def data_fingerprint(dataset) -> str:
-    """SHA-256 of a dataset's transitions (every tensor, in key order): resume checks it."""
+    """SHA-256 of a dataset's transitions (every tensor, in key order): resume checks it.
+
+    Examples:
+        >>> from torchrl_pcm.data import TrajectoryDataset, collect
+        >>> from torchrl_pcm.policies import ZeroPolicy
+        >>> td = collect("Hopper-v5", {"zero": ZeroPolicy(3)}, num_episodes=2, max_steps=5, progress=False)
+        >>> a = data_fingerprint(TrajectoryDataset(td)); td["next", "reward"][0] += 1
+        >>> a == data_fingerprint(TrajectoryDataset(td)), len(a)
+        (False, 64)
+    """
     h = hashlib.sha256()
     data = dataset.data
     for key in sorted(data.keys(True, True), key=str):
