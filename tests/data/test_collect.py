@@ -155,3 +155,94 @@ def test_moved_names_still_importable_from_data():
 
     assert make_env is factory.make_env and env_action_bounds is factory.env_action_bounds
     assert true_value is tv.true_value
+
+
+# ---------------------------------------------------------------------------- actions outside the bounds
+def _fn_policy(fn):
+    from tensordict.nn import TensorDictModule
+
+    return TensorDictModule(fn, in_keys=["observation"], out_keys=["action"])
+
+
+def _hundred(obs):
+    return torch.full((*obs.shape[:-1], 3), 100.0)
+
+
+def _mixed(obs):  # some entries inside [-1, 1], some outside
+    return 2.0 * torch.tanh(5.0 * obs[..., :3])
+
+
+def test_out_of_bounds_actions_are_stored_as_executed():
+    """Issue #13: the data holds the executed (clipped) actions, the real env's next
+    observations are those of the clipped actions, and the clipping is counted and reported."""
+    import gymnasium as gym
+
+    from torchrl_pcm.data.collect import ClippedActionsWarning
+
+    fns = {"hundred": _hundred, "mixed": _mixed}
+    with pytest.warns(ClippedActionsWarning) as caught:
+        td = collect(ENV, {k: _fn_policy(f) for k, f in fns.items()}, num_episodes=2, max_steps=25, seed=3,
+                     progress=False, num_envs=2)
+    env = gym.make(ENV)
+    low, high = env.action_space.low, env.action_space.high
+    assert (td["action"] >= torch.as_tensor(low)).all() and (td["action"] <= torch.as_tensor(high)).all()
+    seeds = collect_seeds(3, 4)
+    expected = {}
+    for pid, (name, fn) in enumerate(fns.items()):
+        outside = total = 0
+        for j in range(2):
+            k = pid * 2 + j
+            sub = td[td["episode"] == k]
+            obs, _ = env.reset(seed=seeds[k])
+            for t in range(sub.batch_size[0]):
+                raw = fn(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+                outside += int(((raw < low) | (raw > high)).sum())
+                total += raw.size
+                executed = np.clip(raw, low, high)
+                np.testing.assert_array_equal(sub["action"][t].numpy(), executed)
+                obs, reward, term, trunc, _ = env.step(executed)
+                np.testing.assert_array_equal(sub["next", "observation"][t].numpy(), obs.astype(np.float32))
+                assert sub["next", "reward"][t].item() == pytest.approx(reward, rel=1e-6)
+        expected[name] = {"entries": outside, "of": total, "fraction": outside / total}
+    env.close()
+    assert DatasetInfo.from_tensordict(td).extra["clipped_actions"] == expected
+    assert expected["hundred"]["fraction"] == 1.0 and 0 < expected["mixed"]["fraction"] < 1
+    # one warning per policy, one line each, naming the policy and the fraction
+    messages = [str(w.message) for w in caught if issubclass(w.category, ClippedActionsWarning)]
+    assert len(messages) == 2 and all("\n" not in m for m in messages)
+    for name, m in zip(fns, messages):
+        assert f"{name!r}" in m and f"{100 * expected[name]['fraction']:.3g}%" in m
+
+
+def test_in_bounds_policies_are_not_warned_about(two_linear, collected):
+    import warnings
+
+    from torchrl_pcm.data.collect import ClippedActionsWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ClippedActionsWarning)
+        collect(ENV, two_linear, num_episodes=1, max_steps=5, seed=5, progress=False)
+    report = DatasetInfo.from_tensordict(collected).extra["clipped_actions"]
+    n = {name: int((collected["policy_id"] == i).sum()) * 3 for i, name in enumerate(two_linear)}
+    assert report == {name: {"entries": 0, "of": n[name], "fraction": 0.0} for name in two_linear}
+
+
+def test_collect_command_reports_clipping_in_one_line(tmp_path, capsys):
+    from torch import nn
+
+    from torchrl_pcm.cli import main
+
+    lin = nn.Linear(11, 3)
+    with torch.no_grad():
+        lin.weight.zero_()
+        lin.bias.fill_(100.0)
+    torch.save(lin, tmp_path / "hundred.pt")  # a whole module: actions of 100 for every state
+    out = tmp_path / "data"
+    assert main(["collect", "--env", ENV, "--policy", str(tmp_path / "hundred.pt"), "--policy", "zero",
+                 "--episodes", "1", "--max-steps", "5", "--out", str(out), "--quiet"]) == 0
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("torchrl-pcm collect: warning: "), lines
+    assert "'hundred'" in lines[0] and "100%" in lines[0] and "'zero'" not in lines[0]
+    ds = TrajectoryDataset.load(out)
+    assert float(ds.data["action"].abs().max()) <= 1.0
+    assert ds.info.extra["clipped_actions"]["hundred"]["fraction"] == 1.0

@@ -15,6 +15,7 @@ index ``k`` (``k = policy_id * num_episodes + j``) is reset with ``seed + k``
 from __future__ import annotations
 
 import importlib
+import warnings
 from collections.abc import Mapping, Sequence
 
 import torch
@@ -26,7 +27,12 @@ from torchrl_pcm.data.info import DatasetInfo
 from torchrl_pcm.keys import STEP_COUNT
 from torchrl_pcm.policies.perturbations import reset_policy_rng
 
-__all__ = ["collect", "collect_seeds"]
+__all__ = ["ClippedActionsWarning", "collect", "collect_seeds"]
+
+
+class ClippedActionsWarning(UserWarning):
+    """A policy emitted actions outside the env's action bounds during :func:`collect` (they were
+    clipped to the bounds, executed and stored clipped)."""
 
 _DEFAULT_MAX_ENVS = 32
 
@@ -66,6 +72,33 @@ def _check_policies(policies) -> list[tuple[str, object]]:
     return [(str(k), v) for k, v in policies.items()]
 
 
+def _action_bounds(env) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """``(low, high)`` of a batched env's bounded action spec, ``[B, act_dim]``; ``None`` when
+    the actions are not bounded (then nothing is clipped)."""
+    space = getattr(env.action_spec, "space", None)
+    low, high = getattr(space, "low", None), getattr(space, "high", None)
+    if not isinstance(low, torch.Tensor) or not isinstance(high, torch.Tensor):
+        return None
+    return low, high
+
+
+def _clipping_report(env_id: str, clipped: dict[str, tuple[int, int]]) -> dict:
+    """``{policy: {"entries", "of", "fraction"}}`` of clipped action entries, and one warning line
+    per policy that had any clipped."""
+    report = {}
+    for name, (count, total) in clipped.items():
+        fraction = count / total if total else 0.0
+        report[name] = {"entries": int(count), "of": int(total), "fraction": fraction}
+        if count:
+            warnings.warn(
+                f"collect {env_id}: policy {name!r} emitted actions outside the action bounds; "
+                f"{100 * fraction:.3g}% of its action entries ({count} of {total}) were clipped to "
+                f"the bounds, as the simulator executes them (the data stores the clipped actions)",
+                ClippedActionsWarning, stacklevel=4,  # _clipping_report, collect, renamed_kwargs
+            )
+    return report
+
+
 def _run_episodes(
     env,
     policy,
@@ -78,6 +111,10 @@ def _run_episodes(
 
     Returns a dict of per-step arrays flattened over kept rows (only real transitions), with
     ``"slot_episode"`` (index into ``seeds``) and ``"t"`` (step within the episode).
+
+    Actions are clipped to the env's action bounds before the step, as the simulator applies
+    them (MuJoCo clamps controls to their range, Pendulum clips its torque): the env executes,
+    and ``"action"`` records, the clipped action; ``"clipped"`` counts each row's clipped entries.
     """
     B = env.batch_size[0]
     n = len(seeds)
@@ -94,8 +131,10 @@ def _run_episodes(
     next_job = first
     reset_seeds = [int(seeds[i]) if i < first else spare_seed - i for i in range(B)]
     td = env.reset(seed=reset_seeds)
+    bounds = _action_bounds(env)
 
-    rec: dict[str, list[torch.Tensor]] = {k: [] for k in ("ep", "t", "reward", "terminated", "truncated")}
+    rec: dict[str, list[torch.Tensor]] = {k: [] for k in ("ep", "t", "reward", "terminated", "truncated",
+                                                          "clipped")}
     if record_obs:
         rec.update(observation=[], action=[], next_observation=[])
     remaining = n
@@ -104,6 +143,13 @@ def _run_episodes(
         td.set(STEP_COUNT, slot_t.unsqueeze(-1).clone())
         with torch.no_grad():
             td = policy(td)
+        action = td.get("action")
+        if bounds is not None:
+            low, high = (b.to(action.device, action.dtype) for b in bounds)
+            rec["clipped"].append(((action < low) | (action > high)).reshape(B, -1).sum(-1))
+            td.set("action", torch.minimum(torch.maximum(action, low), high))
+        else:
+            rec["clipped"].append(torch.zeros(B, dtype=torch.long))
         td = env.step(td)
         nxt = td.get("next")
         terminated = nxt.get("terminated").reshape(B)
@@ -176,6 +222,13 @@ def collect(
     with a ``reset_rng()`` method, such as :class:`~torchrl_pcm.policies.GaussianNoise`) are
     rewound to their own seed first, so the same call gives the same data.
 
+    Actions outside the env's action bounds are clipped to them before the step, as the
+    simulator applies them, so the data holds the executed actions (the ones a model rolled out
+    by :func:`~torchrl_pcm.evaluate` sees, which clamps to the same bounds). The clipped entries
+    are counted per policy, in the info's ``extra["clipped_actions"]``
+    (``{name: {"entries", "of", "fraction"}}``), and a policy with any clipped gets one
+    :class:`ClippedActionsWarning` naming it and the fraction.
+
     Args:
         env_id: gymnasium id, e.g. ``"Hopper-v5"``.
         policies: ``{name: module}``; each module reads ``"observation"`` from a TensorDict of
@@ -214,12 +267,14 @@ def collect(
     total = len(named) * num_episodes
     all_seeds = collect_seeds(seed, total)
     parts = []
+    clipped = {}
     pbar = tqdm(total=total, desc=f"collect {env_id}", unit="ep", disable=not progress)
     try:
-        for pid, (_name, pol) in enumerate(named):
+        for pid, (name, pol) in enumerate(named):
             lo = pid * num_episodes
             r = _run_episodes(env, pol, all_seeds[lo : lo + num_episodes], max_steps, True, pbar)
             n = r["ep"].shape[0]
+            clipped[name] = (int(r["clipped"].sum()), r["action"][0].numel() * n if n else 0)
             term = r["terminated"].unsqueeze(-1)
             trunc = r["truncated"].unsqueeze(-1) & ~term
             parts.append(
@@ -254,5 +309,6 @@ def collect(
         max_steps=int(max_steps),
         seed=int(seed),
         source="collect",
+        extra={"clipped_actions": _clipping_report(env_id, clipped)},
     ).attach(td)
     return td
