@@ -301,3 +301,21 @@ def test_at_name_is_taken_whole(tmp_path):
     assert main([*FAST_TRUTH, "--policy", "builtin:hopper_ars_010+gauss=0.3@ars+gauss=0.3",
                  "--json", str(out)]) == 0
     assert list(strict_json(out)) == ["ars+gauss=0.3"]
+
+
+# ---------------------------------------------------------------------------- model vs env
+@pytest.mark.parametrize("env", ["Walker2d-v5", "HalfCheetah-v5"])
+def test_evaluate_with_an_env_the_model_was_not_trained_on_is_one_line(model_file, env, capsys):
+    # the Hopper model records its task: another --env is refused, naming both
+    assert main(["evaluate", "--model", str(model_file), "--env", env, "--policy", "zero",
+                 "--rollouts", "1", "--horizon", "2", "--quiet"]) == 2
+    line = one_error_line(capsys)
+    assert "Hopper-v5" in line and env in line
+
+
+def test_mpc_with_a_model_of_other_dimensions_is_one_line(model_file, capsys):
+    assert main(["mpc", "--model", f"PCM={model_file}", "--env", "HalfCheetah-v5", "--steps", "1",
+                 "--horizon", "2", "--candidates", "4", "--elites", "2", "--iterations", "1",
+                 "--no-regret", "--no-true", "--quiet"]) == 2
+    line = one_error_line(capsys)
+    assert "Hopper-v5" in line and "HalfCheetah-v5" in line

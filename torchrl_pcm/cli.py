@@ -204,10 +204,13 @@ def cmd_train(args) -> None:
 def _model_and_policies(args):
     from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
+    from torchrl_pcm.envs.factory import check_model_matches_env
+
     model = PolicyConditionedWorldModel.load(args.model)
     env_id = args.env or model.env_id
     if env_id is None:
         raise ValueError(f"{args.model} does not record its task; pass --env ENV")
+    check_model_matches_env(model, env_id, f"model {args.model}")
     return model, env_id, _policies(args.policy, env_id, args.policy_factory)
 
 

@@ -17,7 +17,7 @@ import sys
 
 import torch
 
-__all__ = ["env_action_bounds", "make_env"]
+__all__ = ["check_model_matches_env", "env_action_bounds", "make_env"]
 
 
 def env_action_bounds(env_id: str) -> tuple[list[float], list[float]]:
@@ -132,3 +132,41 @@ def make_env(env_id: str, num_envs: int = 1, device: str | torch.device = "cpu",
     if seed is not None:
         env.set_seed(int(seed))
     return env
+
+
+def check_model_matches_env(model, env_id: str, source: str = "the model") -> None:
+    """Raise a ``ValueError`` naming both sides when ``model`` cannot run on ``env_id``.
+
+    The model's recorded task (``model.env_id``) must equal ``env_id`` when it has one, and its
+    observation and action sizes must match the env's spaces.
+
+    Examples:
+        >>> from torchrl_pcm.world_model import PolicyConditionedWorldModel, WorldModelConfig
+        >>> model = PolicyConditionedWorldModel(WorldModelConfig(obs_dim=11, act_dim=3))
+        >>> check_model_matches_env(model, "Hopper-v5")  # fine: no error
+        >>> try:
+        ...     check_model_matches_env(model, "HalfCheetah-v5")
+        ... except ValueError as err:
+        ...     print(str(err)[:60])
+        the model has 11 observation and 3 action dimensions, but Ha
+    """
+    import gymnasium as gym
+
+    recorded = getattr(model, "env_id", None)
+    if recorded is not None and recorded != env_id:
+        raise ValueError(f"{source} was trained on {recorded}, not {env_id}; pass --env {recorded} "
+                         "or a model of this task")
+    try:
+        env = gym.make(env_id)
+    except Exception as err:  # noqa: BLE001 - name the env in the message
+        raise ValueError(f"cannot make env {env_id!r}: {err}") from err
+    try:
+        obs_dim = int(env.observation_space.shape[0])
+        act_dim = int(env.action_space.shape[0])
+    finally:
+        env.close()
+    if (model.obs_dim, model.act_dim) != (obs_dim, act_dim):
+        raise ValueError(
+            f"{source} has {model.obs_dim} observation and {model.act_dim} action dimensions, but "
+            f"{env_id} has {obs_dim} and {act_dim}"
+        )

@@ -252,9 +252,14 @@ def as_dynamics(model, env_id: str | None = None, sample: bool = False) -> Plann
         if env_id is None:
             raise ValueError("as_dynamics('true') needs env_id")
         return MujocoDynamics(env_id)
+    source = f"model {model}" if isinstance(model, (str, os.PathLike)) else "the model"
     if isinstance(model, (str, os.PathLike)):
         model = PolicyConditionedWorldModel.load(model)
     if isinstance(model, PolicyConditionedWorldModel):
+        if env_id is not None:
+            from torchrl_pcm.envs.factory import check_model_matches_env
+
+            check_model_matches_env(model, env_id, source)
         return WorldModelDynamics(model, env_id=env_id if _has_rule(env_id) else None, sample=sample)
     if all(hasattr(model, m) for m in ("reset_history", "observe", "initial", "rollout")):
         return model
