@@ -161,3 +161,32 @@ def test_sb3_not_imported_by_package():
 
     code = "import sys, torchrl_pcm.policies; assert 'stable_baselines3' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True, cwd=str(__import__("pathlib").Path(__file__).parents[2]))
+
+
+class _RunsCode:
+    """Unpickling this runs ``touch MARKER`` (what a malicious checkpoint would do)."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        import os
+
+        return os.system, (f"touch {self.marker}",)
+
+
+def test_a_policy_pth_that_runs_code_is_refused_unrun(tmp_path):
+    """policy.pth is read with torch.load(weights_only=True): a pickled callable is refused, not run."""
+    import io
+    import zipfile
+
+    marker = tmp_path / "ran"
+    buf = io.BytesIO()
+    torch.save({"w": _RunsCode(marker)}, buf)
+    evil = tmp_path / "evil.zip"
+    with zipfile.ZipFile(evil, "w") as z:
+        z.writestr("data", "{}")
+        z.writestr("policy.pth", buf.getvalue())
+    with pytest.raises(ValueError, match=r"evil\.zip: cannot load policy\.pth as plain tensors"):
+        load_sb3(evil)
+    assert not marker.exists()
