@@ -17,7 +17,16 @@ FLAG_KEYS = (keys.TERMINATED, keys.TRUNCATED, keys.DONE)
 
 
 class MissingKeyError(KeyError):
-    """A required key is absent (a ``KeyError`` whose message prints without escaping)."""
+    """A required key is absent (a ``KeyError`` whose message prints without escaping).
+
+    Examples:
+        >>> from torchrl_pcm.data import TrajectoryDataset
+        >>> try:
+        ...     TrajectoryDataset(TensorDict({"observation": torch.zeros(3, 2)}, [3]))
+        ... except MissingKeyError as err:
+        ...     print(str(err)[:44])
+        dataset is missing required key(s) 'action',
+    """
 
     def __str__(self) -> str:
         return str(self.args[0]) if self.args else ""
