@@ -50,7 +50,8 @@ def true_value(
     """Monte-Carlo value of ``policy`` in the real env: mean of ``sum_t gamma^t r_t`` over episodes.
 
     Episode ``i`` is reset with seed ``seed + TRUE_VALUE_SEED_OFFSET + i`` (see
-    :func:`true_value_seeds`), disjoint from ``collect``'s seeds for the same ``seed``.
+    :func:`true_value_seeds`), disjoint from ``collect``'s seeds for the same ``seed``. Actions
+    are clipped to the env's bounds before each step, as in ``collect`` and in imagined steps.
 
     Args:
         env_id: gymnasium id.
