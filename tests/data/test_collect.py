@@ -147,8 +147,8 @@ def test_data_package_does_not_import_evaluation():
 def test_moved_names_still_importable_from_data():
     import importlib
 
-    from torchrl_pcm.data import make_env, true_value
-    from torchrl_pcm.data.collect import env_action_bounds
+    from torchrl_pcm.envs import env_action_bounds, make_env
+    from torchrl_pcm.evaluation import true_value
 
     factory = importlib.import_module("torchrl_pcm.envs.factory")
     tv = importlib.import_module("torchrl_pcm.evaluation.true_value")

@@ -374,8 +374,7 @@ def test_lean_path_several_policies_rows():
 
 
 def test_reset_with_empty_batched_tensordict_and_real_env_starts():
-    from torchrl_pcm.data import make_env
-    from torchrl_pcm.envs import observations_from_env
+    from torchrl_pcm.envs import make_env, observations_from_env
 
     env = PCMEnv(tiny_model(), hopper_starts(), termination="none")
     td = env.reset(TensorDict(batch_size=[5]))

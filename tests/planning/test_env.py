@@ -10,7 +10,7 @@ import pytest
 import torch
 from torchrl.envs import InitTracker
 
-from torchrl_pcm.data import make_env
+from torchrl_pcm.envs import make_env
 from torchrl_pcm.planning import (
     CEMController,
     MujocoDynamics,

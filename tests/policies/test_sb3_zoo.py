@@ -19,17 +19,13 @@ import torch
 import yaml
 from tensordict import TensorDict
 
+from torchrl_pcm.evaluation import true_value
 from torchrl_pcm.policies import load_policy, load_sb3, make_policy
 from torchrl_pcm.policies.rl_zoo import find_rl_zoo_run, read_rl_zoo_config
 from torchrl_pcm.policies.sb3_pickle import load_vecnormalize
 
 from ._helpers import assert_agrees, reference_values
 from .conftest import find_sb3_zoo
-
-try:
-    from torchrl_pcm.evaluation.true_value import true_value
-except ImportError:  # true_value still in its old home
-    from torchrl_pcm.data.collect import true_value
 
 REPO = Path(__file__).resolve().parents[2]
 _ZOO = find_sb3_zoo()

@@ -5,15 +5,11 @@ import numpy as np
 import pytest
 import torch
 
+from torchrl_pcm.evaluation import true_value
 from torchrl_pcm.policies import load_policy
 from torchrl_pcm.policies.time_feature import append_time_feature
 
 from ._helpers import assert_agrees, numpy_policy, reference_values
-
-try:
-    from torchrl_pcm.evaluation.true_value import true_value
-except ImportError:  # true_value still in its old home
-    from torchrl_pcm.data.collect import true_value
 
 
 @pytest.fixture

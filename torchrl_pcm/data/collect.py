@@ -14,7 +14,6 @@ index ``k`` (``k = policy_id * num_episodes + j``) is reset with ``seed + k``
 
 from __future__ import annotations
 
-import importlib
 import warnings
 from collections.abc import Mapping, Sequence
 
@@ -35,24 +34,6 @@ class ClippedActionsWarning(UserWarning):
     clipped to the bounds, executed and stored clipped)."""
 
 _DEFAULT_MAX_ENVS = 32
-
-# Names that moved out of this module, still importable from here for one release. Resolved
-# lazily: importing them eagerly would make ``torchrl_pcm.data`` import ``torchrl_pcm.evaluation``.
-_MOVED = {
-    "make_env": "torchrl_pcm.envs.factory",
-    "env_action_bounds": "torchrl_pcm.envs.factory",
-    "true_value": "torchrl_pcm.evaluation.true_value",
-    "true_value_seeds": "torchrl_pcm.evaluation.true_value",
-    "TRUE_VALUE_SEED_OFFSET": "torchrl_pcm.evaluation.true_value",
-    "INFO_KEY": "torchrl_pcm.data.info",
-}
-
-
-def __getattr__(name: str):
-    if name in _MOVED:
-        return getattr(importlib.import_module(_MOVED[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
 
 def collect_seeds(seed: int, num_episodes: int) -> list[int]:
     """Reset seeds :func:`collect` uses for global episode indices ``0 .. num_episodes - 1``.

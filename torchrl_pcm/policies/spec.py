@@ -121,7 +121,7 @@ def parse_policy_spec(spec: str) -> tuple[str, list[tuple[str, float, int]], str
 
 
 def _act_dim(env_id: str) -> int:
-    from torchrl_pcm.data.collect import env_action_bounds
+    from torchrl_pcm.envs.factory import env_action_bounds
 
     return len(env_action_bounds(env_id)[0])
 
