@@ -44,6 +44,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 import torchrl_pcm
 from torchrl_pcm.data import TrajectoryDataset, collect
 from torchrl_pcm.evaluation.true_value import true_value
+from torchrl_pcm.keys import DEFAULT_GAMMA
 from torchrl_pcm.metrics import rank_correlation, regret_at_k
 from torchrl_pcm.policies import load_builtin_policy, make_policy
 
@@ -68,7 +69,7 @@ class Args:
     hidden_size: int = _args.arg(128, "PCM dynamics width (the paper uses 200; smaller trains faster on a CPU)")
     rollouts: int = _args.arg(10, "imagined rollouts per checkpoint")
     horizon: int = _args.arg(1000, "imagined (and real) steps per rollout")
-    gamma: float = _args.arg(0.995, "discount")
+    gamma: float = _args.arg(DEFAULT_GAMMA, "discount")
     deterministic: bool = _args.arg(True, "act with the policy's mode (matters for stochastic actors)")
     sample: bool = _args.arg(False, "sample imagined steps from the model's predicted Gaussian, not its mean")
     true_values: bool = _args.arg(False, "also measure each checkpoint's true value in the simulator")

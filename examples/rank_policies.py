@@ -42,6 +42,7 @@ import torch
 import torchrl_pcm
 from torchrl_pcm.data import TrajectoryDataset, collect
 from torchrl_pcm.evaluation.true_value import true_value
+from torchrl_pcm.keys import DEFAULT_GAMMA
 from torchrl_pcm.policies import make_policy
 
 
@@ -65,7 +66,7 @@ class Args:
     max_updates: int = _args.arg(1500, "PCM training updates")
     rollouts: int = _args.arg(10, "imagined rollouts per candidate")
     horizon: int = _args.arg(1000, "imagined (and real) steps per rollout")
-    gamma: float = _args.arg(0.995, "discount")
+    gamma: float = _args.arg(DEFAULT_GAMMA, "discount")
     check: bool = _args.arg(False, "measure true values in the simulator: regret@1 and Spearman")
     true_value_episodes: int = _args.arg(5, "simulator episodes per candidate for --check")
     out: str = _args.arg("runs/rank_policies", "where data, model and results.json go")

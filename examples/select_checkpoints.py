@@ -40,6 +40,7 @@ from torchrl.objectives import IQLLoss, SoftUpdate
 from torchrl_pcm.data import TrajectoryDataset, collect
 from torchrl_pcm.evaluation import evaluate
 from torchrl_pcm.evaluation.true_value import true_value
+from torchrl_pcm.keys import DEFAULT_GAMMA
 from torchrl_pcm.policies import make_policy
 from torchrl_pcm.training import TrainingConfig, WorldModelTrainer, build_model
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
@@ -72,7 +73,7 @@ class Args:
     model_updates: int = 600
     model: tuple[tuple[str, int], ...] = (("hidden_size", 128), ("encoder_hidden_size", 64),
                                           ("embedding_size", 16), ("decoder_hidden_size", 128))
-    gamma: float = 0.995
+    gamma: float = DEFAULT_GAMMA
     rollouts: int = 10
     true_value_episodes: int = 10
     fqe_steps: int = 2500

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 
 import pytest
 
@@ -41,6 +42,36 @@ def test_every_preset_builds_and_holds_its_targets_out(monkeypatch, tmp_path):
             assert c.policy_dir.startswith(str(tmp_path)), name
 
 
+def test_old_field_names_are_deprecated_aliases():
+    with pytest.warns(DeprecationWarning, match="rollouts=") as caught:
+        c = preset("hopper-builtin", rollouts=3, horizon=20)
+    assert (c.num_rollouts, c.eval_max_steps, c.eval_steps) == (3, 20, 20)
+    assert len(caught) == 2
+    with pytest.raises(TypeError, match="both"):
+        BenchmarkConfig(behaviour=("random",), targets=("a", "b", "c"), rollouts=1, num_rollouts=2)
+    c = preset("hopper-builtin", max_steps=30)
+    assert c.eval_max_steps is None and c.eval_steps == 30  # default: the dataset's episode limit
+
+
+def _strict_json(path):
+    """json.loads that refuses NaN and Infinity, as jq and JavaScript do."""
+    def refuse(constant):
+        raise ValueError(f"{path} holds a bare {constant}")
+
+    return json.loads(path.read_text(), parse_constant=refuse)
+
+
+def test_true_values_read_back_with_null_as_nan(tmp_path):
+    from torchrl_pcm.evaluation.results import ValueEstimate
+    from torchrl_pcm.reporting import write_json
+
+    est = ValueEstimate.from_returns("pi", [1.0, 2.0], [1.0, 2.0], [3, 3], gamma=0.9)
+    est = dataclasses.replace(est, stderr=math.nan, returns=[1.0, math.nan])
+    back = benchmark._estimate_from_dict(_strict_json(write_json(tmp_path / "t.json", est.to_dict())))
+    assert math.isnan(back.stderr) and math.isnan(back.returns[1])
+    assert dataclasses.replace(back, stderr=0.0, returns=[]) == dataclasses.replace(est, stderr=0.0, returns=[])
+
+
 def test_targets_must_be_held_out(tmp_path):
     c = BenchmarkConfig(env_id="Hopper-v5", behaviour=("builtin:hopper_ars_010", "random"),
                         targets=("random", "zero", "builtin:hopper_ars_040"), methods=("PAM",),
@@ -61,20 +92,27 @@ def test_quickstart_is_the_quickstart_preset(captured):
     assert cli.main(["quickstart"]) == 0
     assert cli.main(["benchmark", "--preset", "quickstart"]) == 0
     assert captured[0] == captured[1] == preset("quickstart")
-    assert cli.main(["quickstart", "--seed", "3", "--episodes", "2", "--max-updates", "5", "--horizon", "7",
+    assert cli.main(["quickstart", "--seed", "3", "--episodes", "2", "--max-updates", "5", "--max-steps", "7",
                      "--out", "qs", "--quiet"]) == 0
     assert captured[2] == preset("quickstart", data_seed=3, seeds=(3,), episodes_per_policy=2, max_updates=5,
-                                 horizon=7, out_dir="qs", progress=False)
+                                 eval_max_steps=7, out_dir="qs", progress=False)
+    assert captured[2].max_steps == preset("quickstart").max_steps  # the dataset's episodes keep theirs
+    assert cli.main(["quickstart", "--horizon", "7"]) == 0  # the old name of --max-steps
+    assert captured[3].eval_max_steps == 7
 
 
 def test_benchmark_flags_override_the_preset(captured):
     assert cli.main(["benchmark", "--preset", "hopper-builtin", "--seeds", "4", "5", "--methods", "PCM", "PAM",
-                     "--action-weight", "0", "--embedding-size", "8", "--horizon", "50", "--reuse", "old",
-                     "--out", "new", "--quiet"]) == 0
+                     "--action-weight", "0", "--embedding-size", "8", "--eval-max-steps", "50", "--num-rollouts",
+                     "3", "--reuse", "old", "--out", "new", "--quiet"]) == 0
     c = captured[-1]
-    assert (c.seeds, c.methods, c.action_weight, c.horizon, c.reuse_dir, c.out_dir) == (
-        (4, 5), ("PCM", "PAM"), 0.0, 50, "old", "new")
-    assert c.model == {**benchmark.CPU_MODEL, "embedding_size": 8} and c.rollout_horizon == 50
+    assert (c.seeds, c.methods, c.action_weight, c.eval_max_steps, c.num_rollouts, c.reuse_dir, c.out_dir) == (
+        (4, 5), ("PCM", "PAM"), 0.0, 50, 3, "old", "new")
+    assert c.model == {**benchmark.CPU_MODEL, "embedding_size": 8} and c.eval_steps == 50
+    assert c.max_steps == preset("hopper-builtin").max_steps
+    # the old flag names are aliases
+    assert cli.main(["benchmark", "--preset", "hopper-builtin", "--horizon", "40", "--rollouts", "2"]) == 0
+    assert (captured[-1].eval_max_steps, captured[-1].num_rollouts) == (40, 2)
     assert cli.main(["benchmark", "--preset", "quickstart", "--paper-size"]) == 0
     assert captured[-1].model == {}
     assert cli.main(["benchmark", "--behaviour", "random", "--targets", "zero", "random,seed=1",
@@ -91,7 +129,7 @@ def test_benchmark_without_preset_or_policies_is_a_one_line_error(captured, caps
 def test_tiny_run_writes_table_json_and_plot(tmp_path):
     c = preset("hopper-builtin", episodes_per_policy=1, max_steps=15, true_value_episodes=2,
                seeds=(0, 1), methods=("PCM", "PAM"), max_updates=2, batch_episodes=2,
-               model=TINY_MODEL, rollouts=2, out_dir=str(tmp_path / "run"))
+               model=TINY_MODEL, num_rollouts=2, out_dir=str(tmp_path / "run"))
     res = run_benchmark(c)
     out = tmp_path / "run"
     for name in ("results.json", "table.md", "estimates.png", "truth.json", "seed1/pcm.pt"):
@@ -118,3 +156,10 @@ def test_tiny_run_writes_table_json_and_plot(tmp_path):
     assert (out / "seed0" / "pam" / "last.pt").is_file()
     single = (out / "table.md").read_text()  # one seed: estimates with their own stderr
     assert single.splitlines()[0] == "| policy | true value | PAM estimate |"
+    # one seed (as in the quickstart) has no std over seeds: strict JSON says null, never a bare NaN
+    assert math.isnan(again["summary"]["PAM"]["absolute_error"]["seed_std"])
+    saved = _strict_json(out / "results.json")
+    assert saved["summary"]["PAM"]["absolute_error"]["seed_std"] is None
+    assert saved["config"]["num_rollouts"] == c.num_rollouts and saved["config"]["seeds"] == [0]
+    for name in ("truth.json", "data_settings.json"):
+        _strict_json(out / name)

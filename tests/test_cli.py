@@ -33,6 +33,20 @@ def test_every_flag_is_documented():
             assert action.help, f"{name} {action.option_strings} has no help text"
 
 
+def test_one_name_per_concept_old_flags_are_aliases():
+    from torchrl_pcm.keys import DEFAULT_GAMMA
+
+    parser = build_parser()
+    for command in ("evaluate", "select"):
+        base = [command, "--model", "m.pt", "--policy", "zero"]
+        new = parser.parse_args([*base, "--num-rollouts", "3", "--max-steps", "7"])
+        old = parser.parse_args([*base, "--rollouts", "3", "--horizon", "7"])
+        assert (new.num_rollouts, new.max_steps) == (old.num_rollouts, old.max_steps) == (3, 7)
+        assert parser.parse_args(base).gamma == DEFAULT_GAMMA
+    assert parser.parse_args(["true-value", "--env", "E", "--policy", "zero"]).gamma == DEFAULT_GAMMA
+    assert parser.parse_args(["train", "--data", "d", "--out", "m.pt", "--checkpoint-every", "0"]).checkpoint_every == 0
+
+
 def test_collect_then_train_pcm_and_pam(dataset_dir, tmp_path):
     from torchrl_pcm.data import TrajectoryDataset
 
@@ -105,7 +119,7 @@ def model_file(dataset_dir, tmp_path_factory):
 def test_evaluate_writes_the_documented_json_fields(model_file, tmp_path):
     out = tmp_path / "ope.json"
     assert main(["evaluate", "--model", str(model_file), "--policy", "builtin:hopper_ars_040",
-                 "--policy", "zero", "--rollouts", "3", "--horizon", "20", "--json", str(out), "--quiet"]) == 0
+                 "--policy", "zero", "--num-rollouts", "3", "--max-steps", "20", "--json", str(out), "--quiet"]) == 0
     payload = json.loads(out.read_text())
     assert set(payload) == {"hopper_ars_040", "zero"}
     for entry in payload.values():
@@ -119,7 +133,7 @@ def test_select_ranks_and_reports_metrics_with_true_values(model_file, tmp_path,
     truth.write_text(json.dumps({"a": {"value": 1.0}, "b": {"value": 5.0}, "c": 3.0}))
     out = tmp_path / "sel.json"
     assert main(["select", "--model", str(model_file), "--policy", "builtin:hopper_ars_040@a",
-                 "--policy", "zero@b", "--policy", "random@c", "--rollouts", "2", "--horizon", "10",
+                 "--policy", "zero@b", "--policy", "random@c", "--rollouts", "2", "--horizon", "10",  # old names
                  "--true-values", str(truth), "--json", str(out), "--quiet"]) == 0
     payload = json.loads(out.read_text())
     values = [entry["value"] for entry in payload["ranking"]]
@@ -128,8 +142,8 @@ def test_select_ranks_and_reports_metrics_with_true_values(model_file, tmp_path,
     assert "regret@1" in payload["metrics"]
     assert f"selected: {payload['best']}" in capsys.readouterr().out
     truth.write_text(json.dumps({"a": 1.0}))
-    assert main(["select", "--model", str(model_file), "--policy", "zero@b", "--rollouts", "2",
-                 "--horizon", "5", "--true-values", str(truth), "--quiet"]) == 2
+    assert main(["select", "--model", str(model_file), "--policy", "zero@b", "--num-rollouts", "2",
+                 "--max-steps", "5", "--true-values", str(truth), "--quiet"]) == 2
     assert "no true value for ['b']" in capsys.readouterr().err
 
 

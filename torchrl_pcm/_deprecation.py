@@ -20,15 +20,17 @@ def renamed_kwargs(**renames: str):
     """
 
     def decorate(func):
+        name = func.__qualname__.removesuffix(".__init__")  # a class's __init__: the class name
+
         @functools.wraps(func)
         def wrapper(*args, **kwargs):
             for old, new in renames.items():
                 if old not in kwargs:
                     continue
                 if new in kwargs:
-                    raise TypeError(f"{func.__name__}() got both {old}= (deprecated) and {new}=; pass only {new}=")
+                    raise TypeError(f"{name}() got both {old}= (deprecated) and {new}=; pass only {new}=")
                 warnings.warn(
-                    f"{func.__name__}({old}=...) is deprecated and will be removed in the next release; "
+                    f"{name}({old}=...) is deprecated and will be removed in the next release; "
                     f"use {new}=...",
                     DeprecationWarning,
                     stacklevel=2,

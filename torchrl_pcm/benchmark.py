@@ -11,6 +11,10 @@ policy's value, measure the targets' true values in the simulator, and report th
 The dataset is collected once (``data_seed``); each seed in ``seeds`` retrains every model
 (initialisation, batches, dropout) and reseeds the OPE rollouts. The true values are measured
 after every estimate, so nothing looks at them before the metrics.
+
+The presets (:func:`~torchrl_pcm.benchmark_presets.preset`, ``PRESETS``) and the spec helpers
+(``resolve_spec``, ``make_policies``) are documented in :mod:`torchrl_pcm.benchmark_presets`
+and importable from here too.
 """
 
 from __future__ import annotations
@@ -28,23 +32,25 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from torchrl_pcm._deprecation import renamed_kwargs
+from torchrl_pcm.benchmark_presets import CPU_MODEL as CPU_MODEL
+from torchrl_pcm.benchmark_presets import PRESETS as PRESETS
+from torchrl_pcm.benchmark_presets import make_policies as make_policies
+from torchrl_pcm.benchmark_presets import preset as preset
+from torchrl_pcm.benchmark_presets import resolve_spec as resolve_spec
 from torchrl_pcm.data import TrajectoryDataset, collect
 from torchrl_pcm.evaluation.results import ValueEstimate
 from torchrl_pcm.evaluation.returns import discounted_return
 from torchrl_pcm.evaluation.true_value import true_value
 from torchrl_pcm.keys import DEFAULT_GAMMA
 from torchrl_pcm.metrics import summarize
-from torchrl_pcm.policies import make_policy
-from torchrl_pcm.policies.spec import parse_policy_spec
+from torchrl_pcm.reporting import write_json
 
-__all__ = ["BenchmarkConfig", "PRESETS", "behaviour_values", "make_policies", "preset",
-           "resolve_spec", "run_benchmark"]
+__all__ = ["BenchmarkConfig", "behaviour_values", "run_benchmark"]
 
 METHODS = ("PCM", "PAM", "FQE")
 METRICS = ("absolute_error", "rank_correlation", "regret@1")
-
-#: Model size used by the CPU presets (the paper's appendix sizes are the WorldModelConfig defaults).
-CPU_MODEL = {"hidden_size": 128, "encoder_hidden_size": 64, "embedding_size": 16, "decoder_hidden_size": 128}
+_RENAMED = {"rollouts": "num_rollouts", "horizon": "eval_max_steps"}  # old field name -> new
 
 
 @dataclasses.dataclass
@@ -56,7 +62,8 @@ class BenchmarkConfig:
         behaviour: policy specs that collect the dataset.
         targets: held-out policy specs to evaluate (none may also be a behaviour policy).
         policy_dir: directory where bare spec sources (``ppo``) are looked up as ``NAME.json``.
-        episodes_per_policy, max_steps, data_seed: the dataset.
+        episodes_per_policy, max_steps, data_seed: the dataset (``max_steps``: the step limit of
+            a collected episode, as in :func:`~torchrl_pcm.data.collect`).
         true_value_episodes: simulator episodes per target for the ground truth.
         seeds: training/evaluation seeds (>= 3 for the reported std over seeds).
         methods: subset of ``("PCM", "PAM", "FQE")``.
@@ -66,8 +73,10 @@ class BenchmarkConfig:
             most 200) and early stopping (``None``: none, the whole budget is used).
         training_logs: keep each model's checkpoints and CSV log in ``out_dir/seedS/pcm/`` etc.
         model: WorldModelConfig overrides for both models (``{}``: the paper's sizes).
-        rollouts, horizon, gamma: OPE settings; ``horizon=None`` uses ``max_steps``. The true
-            values are measured over the same horizon.
+        num_rollouts, eval_max_steps, gamma: OPE settings (``evaluate(num_rollouts=,
+            max_steps=eval_max_steps)``); ``eval_max_steps=None`` uses ``max_steps``. The true
+            values are measured over the same number of steps (:attr:`eval_steps`). The old
+            names ``rollouts=`` and ``horizon=`` are deprecated aliases.
         fqe_steps, fqe_batch_size, fqe_lr, fqe_target_update_interval, fqe_hidden: FQE budget,
             the same for every target.
         out_dir: output directory; ``reuse_dir``: a previous run whose dataset and true values
@@ -99,8 +108,8 @@ class BenchmarkConfig:
     patience: int | None = None
     training_logs: bool = False
     model: dict = dataclasses.field(default_factory=lambda: dict(CPU_MODEL))
-    rollouts: int = 10
-    horizon: int | None = None
+    num_rollouts: int = 10
+    eval_max_steps: int | None = None
     gamma: float = DEFAULT_GAMMA
     fqe_steps: int = 2500
     fqe_batch_size: int = 256
@@ -126,114 +135,16 @@ class BenchmarkConfig:
         self.fqe_hidden = tuple(self.fqe_hidden)
 
     @property
-    def rollout_horizon(self) -> int:
-        """Steps per imagined rollout and per ground-truth episode."""
-        return self.horizon or self.max_steps
+    def eval_steps(self) -> int:
+        """Steps per imagined rollout and per ground-truth episode (``eval_max_steps or max_steps``)."""
+        return self.eval_max_steps or self.max_steps
 
 
-# ---------------------------------------------------------------------------- presets
-_HOPPER_ARS = dict(
-    env_id="Hopper-v5",
-    behaviour=("builtin:hopper_ars_010", "builtin:hopper_ars_100+gauss=0.3", "builtin:hopper_ars_300",
-               "builtin:hopper_ars_160+eps=0.4", "random"),
-    targets=("builtin:hopper_ars_040", "builtin:hopper_ars_100", "builtin:hopper_ars_160",
-             "builtin:hopper_ars_300+gauss=0.2", "builtin:hopper_ars_010+gauss=0.3",
-             "builtin:hopper_ars_100+eps=0.2"),
-)
-
-#: name -> BenchmarkConfig settings; ``{zoo}`` in ``policy_dir`` is the shared zoo
-#: (``$TORCHRL_PCM_ZOO``, else ``../shared/zoo`` beside the repository).
-PRESETS: dict[str, dict] = {
-    # the README's first command: the paper's model sizes, TrainingConfig's holdout schedule
-    "quickstart": dict(
-        _HOPPER_ARS, true_value_episodes=10, seeds=(0,), methods=("PCM", "PAM"), max_updates=3000,
-        eval_every=200, patience=8, training_logs=True, model={}, out_dir="quickstart-out", progress=True,
-    ),
-    "hopper-builtin": dict(_HOPPER_ARS),
-    "halfcheetah-builtin": dict(
-        env_id="HalfCheetah-v5",
-        behaviour=("builtin:halfcheetah_ars_005", "builtin:halfcheetah_ars_020+gauss=0.3",
-                   "builtin:halfcheetah_ars_100", "builtin:halfcheetah_ars_050+eps=0.4", "random"),
-        targets=("builtin:halfcheetah_ars_010", "builtin:halfcheetah_ars_020", "builtin:halfcheetah_ars_050",
-                 "builtin:halfcheetah_ars_100+gauss=0.2", "builtin:halfcheetah_ars_005+gauss=0.3",
-                 "builtin:halfcheetah_ars_020+eps=0.2"),
-    ),
-    "hopper-zoo": dict(
-        env_id="Hopper-v5", policy_dir="{zoo}/Hopper-v5",
-        behaviour=("a2c", "a2c+gauss=0.3", "sac", "sac+eps=0.5", "trpo", "trpo+gauss=0.6", "random"),
-        targets=("ppo", "a2c_best", "ppo+gauss=0.3", "ppo+eps=0.5", "sac+gauss=0.2",
-                 "trpo+eps=0.3", "trpo+gauss=0.3", "a2c+eps=0.5"),
-    ),
-    "halfcheetah-zoo": dict(
-        env_id="HalfCheetah-v5", policy_dir="{zoo}/HalfCheetah-v5",
-        behaviour=("trpo", "trpo+gauss=0.5", "a2c", "a2c+eps=0.4", "sac", "sac+gauss=0.6", "random"),
-        targets=("ppo", "a2c_best", "ppo+gauss=0.3", "ppo+eps=0.5", "sac+gauss=0.2",
-                 "sac+eps=0.3", "trpo+eps=0.5", "a2c+gauss=0.3"),
-    ),
-}
-
-
-def _zoo_dir() -> Path:
-    env = os.environ.get("TORCHRL_PCM_ZOO")
-    return Path(env) if env else Path(__file__).resolve().parents[1].parent / "shared" / "zoo"
-
-
-def preset(name: str, **overrides) -> BenchmarkConfig:
-    """The configuration of preset ``name`` (see :data:`PRESETS`), with ``overrides`` applied.
-
-    ``quickstart``: the README's job (Hopper ARS ladder, one seed, PCM and PAM at the paper's
-    sizes, 3000 updates). ``hopper-builtin`` / ``halfcheetah-builtin``: the package's ARS
-    ladders, three seeds, CPU-sized models. ``hopper-zoo`` / ``halfcheetah-zoo``: the shared
-    zoo's policies, their perturbations and a random policy; targets are the held-out zoo
-    policies (``ppo``, ``a2c_best``) and unseen perturbations.
-
-    Examples:
-        >>> preset("hopper-builtin").targets[0]
-        'builtin:hopper_ars_040'
-        >>> preset("quickstart", max_updates=20).max_updates
-        20
-    """
-    if name not in PRESETS:
-        raise KeyError(f"unknown preset {name!r}; available: {sorted(PRESETS)}")
-    settings = dict(PRESETS[name])
-    if settings.get("policy_dir"):
-        settings["policy_dir"] = settings["policy_dir"].format(zoo=_zoo_dir())
-    return BenchmarkConfig(**{**settings, **overrides})
+# the old field names, accepted with a DeprecationWarning
+BenchmarkConfig.__init__ = renamed_kwargs(**_RENAMED)(BenchmarkConfig.__init__)
 
 
 # ---------------------------------------------------------------------------- helpers
-def resolve_spec(spec: str, policy_dir: str | None) -> str:
-    """Prefix a bare SOURCE with ``policy_dir`` when ``policy_dir/SOURCE.json`` exists.
-
-    Examples:
-        >>> resolve_spec("random+gauss=0.1", "/nowhere")
-        'random+gauss=0.1'
-    """
-    if policy_dir is None:
-        return spec
-    source, _, _ = parse_policy_spec(spec)
-    bare = "/" not in source and ":" not in source and not source.startswith(("random", "zero"))
-    if bare and (Path(policy_dir) / f"{source}.json").is_file():
-        return str(Path(policy_dir) / spec)
-    return spec
-
-
-def make_policies(specs, env_id: str, policy_dir: str | None = None) -> dict:
-    """``{name: module}`` for a list of specs; names must be unique.
-
-    Examples:
-        >>> sorted(make_policies(["zero", "random@r"], "Pendulum-v1"))
-        ['r', 'zero']
-    """
-    out = {}
-    for spec in specs:
-        name, module = make_policy(resolve_spec(spec, policy_dir), env_id)
-        if name in out:
-            raise ValueError(f"two policy specs give the same name {name!r}; add @NAME to one of them")
-        out[name] = module
-    return out
-
-
 def behaviour_values(dataset: TrajectoryDataset, gamma: float) -> dict[str, float]:
     """Per behaviour policy, the mean discounted return of its episodes in the data
     (a check of the value scale that needs no target information).
@@ -275,23 +186,31 @@ def _load_or_collect(c: BenchmarkConfig, out: Path, behaviour: dict, log) -> Tra
     dataset = TrajectoryDataset(collect(c.env_id, behaviour, num_episodes=c.episodes_per_policy,
                                         max_steps=c.max_steps, seed=c.data_seed, progress=c.progress))
     dataset.save(out / "data", overwrite=True)
-    (out / "data_settings.json").write_text(json.dumps(want))
+    write_json(out / "data_settings.json", want)
     return dataset
 
 
 def _load_or_measure_truth(c: BenchmarkConfig, out: Path, targets: dict, log) -> dict[str, ValueEstimate]:
-    want = _settings(c, _TRUTH_KEYS, max_steps=c.rollout_horizon)
+    want = _settings(c, _TRUTH_KEYS, max_steps=c.eval_steps)
     for base in ([Path(c.reuse_dir)] if c.reuse_dir else []) + [out]:
         path = base / "truth.json"
         if path.is_file() and json.loads(path.read_text())["settings"] == want:
             log(f"reusing true values from {path}")
-            return {n: ValueEstimate(**{k: v for k, v in d.items() if k != "mean_length"})
-                    for n, d in json.loads(path.read_text())["values"].items()}
+            return {n: _estimate_from_dict(d) for n, d in json.loads(path.read_text())["values"].items()}
     truth = {name: true_value(c.env_id, pol, num_episodes=c.true_value_episodes, gamma=c.gamma,
-                              max_steps=c.rollout_horizon, seed=c.data_seed, name=name)
+                              max_steps=c.eval_steps, seed=c.data_seed, name=name)
              for name, pol in targets.items()}
-    (out / "truth.json").write_text(json.dumps({"settings": want, "values": {n: t.to_dict() for n, t in truth.items()}}))
+    write_json(out / "truth.json", {"settings": want, "values": {n: t.to_dict() for n, t in truth.items()}})
     return truth
+
+
+def _estimate_from_dict(d: dict) -> ValueEstimate:
+    """A ``ValueEstimate.to_dict()`` read back from strict JSON, where ``null`` is a non-finite number."""
+    def number(v):
+        return math.nan if v is None else v
+
+    return ValueEstimate(**{k: [number(x) for x in v] if isinstance(v, list) else number(v)
+                            for k, v in d.items() if k != "mean_length"})
 
 
 def _train(c: BenchmarkConfig, dataset: TrajectoryDataset, kind: str, seed: int, out: Path):
@@ -316,7 +235,7 @@ def _estimate(c: BenchmarkConfig, model, targets: dict, seed: int, dataset) -> d
     """The one OPE call of the runner."""
     from torchrl_pcm.evaluation import evaluate
 
-    return evaluate(model, targets, num_rollouts=c.rollouts, max_steps=c.rollout_horizon, gamma=c.gamma,
+    return evaluate(model, targets, num_rollouts=c.num_rollouts, max_steps=c.eval_steps, gamma=c.gamma,
                     seed=seed, initial_observations=dataset, env_id=c.env_id, progress=c.progress)
 
 
@@ -456,7 +375,7 @@ def run_benchmark(c: BenchmarkConfig, log: Callable[[str], None] | None = None) 
         "training": train_info,
         "timings_s": timings,
     }
-    (out / "results.json").write_text(json.dumps(results, indent=2, default=float))
+    write_json(out / "results.json", results)
     table = benchmark_table(results)
     (out / "table.md").write_text(table + "\n")
     print("\n" + table + f"\n\nplot: {plot}\nresults: {out / 'results.json'}", flush=True)

@@ -14,6 +14,7 @@ import time
 import zipfile
 from pathlib import Path
 
+from torchrl_pcm.keys import DEFAULT_GAMMA
 from torchrl_pcm.policies.spec import POLICY_SPEC_HELP
 
 
@@ -173,7 +174,7 @@ def cmd_train(args) -> None:
     overrides = {k: v for k, v in dict(
         max_updates=args.max_updates, seed=args.seed, lr=args.lr, batch_episodes=args.batch_episodes,
         chunk_len=args.chunk_len, max_time_s=args.max_time, eval_every=args.eval_every,
-        patience=args.patience, action_weight=args.action_weight,
+        patience=args.patience, action_weight=args.action_weight, checkpoint_every=args.checkpoint_every,
     ).items() if v is not None}
     if args.resume:
         trainer = WorldModelTrainer.resume(args.resume, dataset, out_dir=run_dir, logger=logger,
@@ -202,9 +203,8 @@ def cmd_train(args) -> None:
 
 
 def _model_and_policies(args):
-    from torchrl_pcm.world_model import PolicyConditionedWorldModel
-
     from torchrl_pcm.envs.factory import check_model_matches_env
+    from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
     model = PolicyConditionedWorldModel.load(args.model)
     env_id = args.env or model.env_id
@@ -215,7 +215,7 @@ def _model_and_policies(args):
 
 
 def _ope_kwargs(args, model, env_id) -> dict:
-    kwargs = dict(num_rollouts=args.rollouts, horizon=args.horizon, gamma=args.gamma, seed=args.seed,
+    kwargs = dict(num_rollouts=args.num_rollouts, max_steps=args.max_steps, gamma=args.gamma, seed=args.seed,
                   progress=not args.quiet, env_id=env_id, sample=args.sample)
     if args.data:
         from torchrl_pcm.data import TrajectoryDataset
@@ -225,7 +225,7 @@ def _ope_kwargs(args, model, env_id) -> dict:
         from torchrl_pcm.envs import observations_from_env
         from torchrl_pcm.envs.factory import make_env
 
-        kwargs["initial_observations"] = observations_from_env(make_env(env_id), args.rollouts, seed=args.seed)
+        kwargs["initial_observations"] = observations_from_env(make_env(env_id), args.num_rollouts, seed=args.seed)
     elif model.initial_observations is None:
         raise ValueError(f"{args.model} holds no initial states; pass --data DIR or --real-starts")
     return kwargs
@@ -281,7 +281,7 @@ def cmd_quickstart(args) -> None:
 
     overrides = {k: v for k, v in dict(
         out_dir=args.out, max_updates=args.max_updates, episodes_per_policy=args.episodes,
-        horizon=args.horizon,
+        eval_max_steps=args.max_steps,
     ).items() if v is not None}
     if args.seed is not None:  # one seed for everything: the data, the training, the rollouts
         overrides.update(data_seed=args.seed, seeds=(args.seed,))
@@ -296,7 +296,8 @@ def cmd_benchmark(args) -> None:
         episodes_per_policy=args.episodes_per_policy, max_steps=args.max_steps, data_seed=args.data_seed,
         true_value_episodes=args.true_value_episodes, seeds=args.seeds, methods=args.methods,
         max_updates=args.max_updates, max_time_s=args.max_time_s, action_weight=args.action_weight,
-        rollouts=args.rollouts, horizon=args.horizon, gamma=args.gamma, fqe_steps=args.fqe_steps,
+        num_rollouts=args.num_rollouts, eval_max_steps=args.eval_max_steps, gamma=args.gamma,
+        fqe_steps=args.fqe_steps,
         out_dir=args.out, reuse_dir=args.reuse,
     )
     # None: not given (0 and 0.0 are values, e.g. --action-weight 0)
@@ -329,14 +330,18 @@ def _discount(text: str) -> float:
     return gamma
 
 
-def _positive_int(text: str) -> int:
+def _positive_int(text: str, least: int = 1) -> int:
     try:
         value = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    if value < least:
+        raise argparse.ArgumentTypeError(f"must be >= {least}, got {value}")
     return value
+
+
+def _count(text: str) -> int:
+    return _positive_int(text, least=0)
 
 
 class _Formatter(argparse.RawDescriptionHelpFormatter):
@@ -380,7 +385,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None, help="seed (default 0)")
     p.add_argument("--max-updates", type=int, default=None, help="training budget per model (default 3000)")
     p.add_argument("--episodes", type=int, default=None, help="episodes per behaviour policy (default 10)")
-    p.add_argument("--horizon", type=int, default=None, help="OPE horizon (default 1000)")
+    p.add_argument("--max-steps", "--horizon", type=_positive_int, default=None,
+                   help="steps per imagined rollout and per true-value episode (default 1000)")
 
     from torchrl_pcm.benchmark import METHODS, PRESETS
 
@@ -404,9 +410,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--action-weight", type=float, default=None, help="PCM's lambda (0 disables the decoder loss)")
     p.add_argument("--embedding-size", type=_positive_int, default=None, help="size of z")
     p.add_argument("--paper-size", action="store_true", help="the paper's model sizes instead of the preset's")
-    p.add_argument("--rollouts", type=_positive_int, default=None, help="imagined rollouts per target")
-    p.add_argument("--horizon", type=_positive_int, default=None, help="OPE and true-value horizon (default: --max-steps)")
-    p.add_argument("--gamma", type=_discount, default=None, help="discount")
+    p.add_argument("--num-rollouts", "--rollouts", type=_positive_int, default=None, help="imagined rollouts per target")
+    p.add_argument("--eval-max-steps", "--horizon", type=_positive_int, default=None,
+                   help="steps per imagined rollout and per true-value episode (default: --max-steps)")
+    p.add_argument("--gamma", type=_discount, default=None, help=f"discount (default {DEFAULT_GAMMA})")
     p.add_argument("--fqe-steps", type=_positive_int, default=None, help="FQE gradient steps per target")
     p.add_argument("--out", default=None, help="output directory")
     p.add_argument("--reuse", default=None, metavar="DIR", help="reuse the dataset and true values of this run")
@@ -431,7 +438,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="builds the module of every PATH.pt policy that holds a state_dict "
                         "(spec syntax below; MODULE is imported: your own code)")
     p.add_argument("--episodes", type=_positive_int, default=10, help="episodes per policy")
-    p.add_argument("--gamma", type=_discount, default=0.995, help="discount")
+    p.add_argument("--gamma", type=_discount, default=DEFAULT_GAMMA, help="discount")
     p.add_argument("--max-steps", type=_positive_int, default=1000, help="step limit per episode")
     p.add_argument("--seed", type=int, default=0, help="base seed (disjoint from collect's seeds)")
     p.add_argument("--json", default=None, help="write the results to this JSON file")
@@ -453,6 +460,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--logger", choices=["csv", "wandb", "tensorboard", "none"], default="csv",
                    help="metrics logger; wandb runs offline unless WANDB_MODE says otherwise")
     p.add_argument("--run-dir", default=None, help="checkpoints and logs (default: OUT without suffix)")
+    p.add_argument("--checkpoint-every", type=_count, default=None, metavar="N",
+                   help="updates between trainer checkpoints (RUN_DIR/last.pt; default 1000; 0: only at "
+                        "the end and at Ctrl-C)")
     p.add_argument("--resume", default=None, metavar="CKPT", help="continue from a trainer checkpoint (last.pt)")
     def add_ope(p):
         p.add_argument("--model", required=True, help="a model file from `train`")
@@ -462,9 +472,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="builds the module of every PATH.pt policy that holds a state_dict "
                             "(spec syntax below; MODULE is imported: your own code)")
         p.add_argument("--env", default=None, help="gymnasium id (default: the one the model was trained on)")
-        p.add_argument("--rollouts", type=int, default=10, help="imagined rollouts per policy")
-        p.add_argument("--horizon", type=int, default=1000, help="rollout length")
-        p.add_argument("--gamma", type=_discount, default=0.995, help="discount")
+        p.add_argument("--num-rollouts", "--rollouts", type=_positive_int, default=10, help="imagined rollouts per policy")
+        p.add_argument("--max-steps", "--horizon", type=_positive_int, default=1000, help="steps per imagined rollout")
+        p.add_argument("--gamma", type=_discount, default=DEFAULT_GAMMA, help="discount")
         p.add_argument("--seed", type=int, default=0, help="seed of start states and stochastic policies")
         p.add_argument("--sample", action="store_true", help="sample model predictions instead of the mean")
         p.add_argument("--data", default=None,

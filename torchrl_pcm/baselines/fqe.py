@@ -38,6 +38,7 @@ from torchrl_pcm.baselines.d3rlpy_adapter import (
     to_d3rlpy_dataset,
 )
 from torchrl_pcm.evaluation.results import ValueEstimate
+from torchrl_pcm.keys import DEFAULT_GAMMA
 
 __all__ = [
     "FQESettings",
@@ -136,7 +137,7 @@ class FittedFQE:
         return q.reshape(int(num_action_samples), s.shape[0]).mean(0)
 
 
-def fit_fqe(dataset, policy, gamma: float = 0.995, settings: FQESettings | None = None,
+def fit_fqe(dataset, policy, gamma: float = DEFAULT_GAMMA, settings: FQESettings | None = None,
             buffer=None, exploration_type=None) -> FittedFQE:
     """Fit d3rlpy's FQE for one target policy on ``dataset``.
 
@@ -207,7 +208,7 @@ def fit_fqe(dataset, policy, gamma: float = 0.995, settings: FQESettings | None 
 def fqe_evaluate(
     dataset,
     policies: Mapping,
-    gamma: float = 0.995,
+    gamma: float = DEFAULT_GAMMA,
     settings: FQESettings | None = None,
     initial_observations=None,
     progress: bool = True,
