@@ -1,0 +1,219 @@
+"""The ``torchrl-pcm`` argument parser: every subcommand, flag and help text."""
+
+from __future__ import annotations
+
+import argparse
+
+from torchrl_pcm.cli.commands import (
+    cmd_benchmark,
+    cmd_collect,
+    cmd_evaluate,
+    cmd_mpc,
+    cmd_quickstart,
+    cmd_select,
+    cmd_train,
+    cmd_true_value,
+)
+from torchrl_pcm.keys import DEFAULT_GAMMA
+from torchrl_pcm.policies.spec import POLICY_SPEC_HELP
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors: ``torchrl-pcm train: error: ... (see --help)``, status 2."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _discount(text: str) -> float:
+    try:
+        gamma = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"gamma must be a number in [0, 1], got {text!r}") from None
+    if not 0.0 <= gamma <= 1.0:  # also rejects nan
+        raise argparse.ArgumentTypeError(f"gamma must be in [0, 1], got {text}")
+    return gamma
+
+
+def _positive_int(text: str, least: int = 1) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < least:
+        raise argparse.ArgumentTypeError(f"must be >= {least}, got {value}")
+    return value
+
+
+def _count(text: str) -> int:
+    return _positive_int(text, least=0)
+
+
+class _Formatter(argparse.RawDescriptionHelpFormatter):
+    """Keeps the policy-spec epilog's layout and shows each real default (not None/False)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        default = action.default
+        shown = default is not None and default is not False and default is not argparse.SUPPRESS
+        if shown and "(default" not in text:
+            text += " (default: %(default)s)"
+        return text
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="torchrl-pcm", formatter_class=_Formatter,
+        description="Policy-conditioned environment models for TorchRL: judge, pick and plan with "
+                    "policies without touching the real system.",
+        epilog=POLICY_SPEC_HELP,
+    )
+    # One thread by default: the networks are small, and on a busy machine torch's thread pool
+    # made training updates 10-20x slower (measured on the 2-core development machine).
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch CPU threads; 0 keeps torch's own choice")
+    parser.add_argument("--debug", action="store_true",
+                        help="show the full traceback of an error (also: TORCHRL_PCM_DEBUG=1)")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def add(name, func, help_text):
+        p = sub.add_parser(name, help=help_text, description=help_text, formatter_class=_Formatter,
+                           epilog=POLICY_SPEC_HELP)
+        p.set_defaults(func=func)
+        p.add_argument("--quiet", action="store_true", help="no progress bars")
+        return p
+
+    p = add("quickstart", cmd_quickstart,
+            "The whole job on built-in defaults (Hopper-v5): collect, train PCM and PAM, estimate "
+            "held-out policies, compare with the simulator's true values; table, JSON and plot.")
+    p.add_argument("--out", default=None, help="output directory (default quickstart-out)")
+    p.add_argument("--seed", type=int, default=None, help="seed (default 0)")
+    p.add_argument("--max-updates", type=int, default=None, help="training budget per model (default 3000)")
+    p.add_argument("--episodes", type=int, default=None, help="episodes per behaviour policy (default 10)")
+    p.add_argument("--max-steps", "--horizon", type=_positive_int, default=None,
+                   help="steps per imagined rollout and per true-value episode (default 1000)")
+
+    from torchrl_pcm.benchmark import METHODS, PRESETS
+
+    p = add("benchmark", cmd_benchmark,
+            "OPE accuracy on held-out target policies: PCM vs PAM vs FQE, metrics over seeds; "
+            "results.json, table.md and estimates.png (`quickstart` is the preset of that name).")
+    p.add_argument("--preset", choices=sorted(PRESETS), default=None,
+                   help="a ready configuration; the flags below override it")
+    p.add_argument("--env", default=None, help="gymnasium id (default Hopper-v5)")
+    p.add_argument("--policy-dir", default=None, help="where bare spec sources (ppo) are looked up as NAME.json")
+    p.add_argument("--behaviour", nargs="+", default=None, metavar="SPEC", help="policies that collect the data")
+    p.add_argument("--targets", nargs="+", default=None, metavar="SPEC", help="held-out policies to evaluate (>= 3)")
+    p.add_argument("--episodes-per-policy", type=_positive_int, default=None, help="dataset episodes per behaviour policy")
+    p.add_argument("--max-steps", type=_positive_int, default=None, help="step limit per episode")
+    p.add_argument("--data-seed", type=int, default=None, help="seed of the collection and the true values")
+    p.add_argument("--true-value-episodes", type=_positive_int, default=None, help="simulator episodes per target")
+    p.add_argument("--seeds", type=int, nargs="+", default=None, help="training/evaluation seeds")
+    p.add_argument("--methods", nargs="+", choices=METHODS, default=None, help="methods to compare")
+    p.add_argument("--max-updates", type=_positive_int, default=None, help="training budget per model")
+    p.add_argument("--max-time-s", type=float, default=None, help="wall-clock training budget per model")
+    p.add_argument("--action-weight", type=float, default=None, help="PCM's lambda (0 disables the decoder loss)")
+    p.add_argument("--embedding-size", type=_positive_int, default=None, help="size of z")
+    p.add_argument("--paper-size", action="store_true", help="the paper's model sizes instead of the preset's")
+    p.add_argument("--num-rollouts", "--rollouts", type=_positive_int, default=None, help="imagined rollouts per target")
+    p.add_argument("--eval-max-steps", "--horizon", type=_positive_int, default=None,
+                   help="steps per imagined rollout and per true-value episode (default: --max-steps)")
+    p.add_argument("--gamma", type=_discount, default=None, help=f"discount (default {DEFAULT_GAMMA})")
+    p.add_argument("--fqe-steps", type=_positive_int, default=None, help="FQE gradient steps per target")
+    p.add_argument("--out", default=None, help="output directory")
+    p.add_argument("--reuse", default=None, metavar="DIR", help="reuse the dataset and true values of this run")
+
+    p = add("collect", cmd_collect, "Collect a multi-policy offline dataset from a real env.")
+    p.add_argument("--env", required=True, help="gymnasium id, e.g. Hopper-v5")
+    p.add_argument("--policy", action="append", required=True, metavar="SPEC",
+                   help="a behaviour policy (repeat for several; syntax below)")
+    p.add_argument("--policy-factory", default=None, metavar="MODULE:FUNCTION",
+                   help="builds the module of every PATH.pt policy that holds a state_dict "
+                        "(spec syntax below; MODULE is imported: your own code)")
+    p.add_argument("--episodes", type=_positive_int, default=10, help="episodes per policy")
+    p.add_argument("--max-steps", type=_positive_int, default=1000, help="step limit per episode")
+    p.add_argument("--seed", type=int, default=0, help="base reset seed")
+    p.add_argument("--out", required=True, help="dataset directory to create")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing dataset directory")
+
+    p = add("true-value", cmd_true_value, "Monte-Carlo value of policies in the real env.")
+    p.add_argument("--env", required=True, help="gymnasium id, e.g. Hopper-v5")
+    p.add_argument("--policy", action="append", required=True, metavar="SPEC", help="policy (repeatable)")
+    p.add_argument("--policy-factory", default=None, metavar="MODULE:FUNCTION",
+                   help="builds the module of every PATH.pt policy that holds a state_dict "
+                        "(spec syntax below; MODULE is imported: your own code)")
+    p.add_argument("--episodes", type=_positive_int, default=10, help="episodes per policy")
+    p.add_argument("--gamma", type=_discount, default=DEFAULT_GAMMA, help="discount")
+    p.add_argument("--max-steps", type=_positive_int, default=1000, help="step limit per episode")
+    p.add_argument("--seed", type=int, default=0, help="base seed (disjoint from collect's seeds)")
+    p.add_argument("--json", default=None, help="write the results to this JSON file")
+
+    p = add("train", cmd_train, "Train a PCM (or PAM with --pam) on a collected dataset.")
+    p.add_argument("--data", required=True, help="dataset directory (from `collect`)")
+    p.add_argument("--out", required=True, help="model file to write")
+    p.add_argument("--pam", action="store_true", help="train the policy-agnostic ablation (no encoder)")
+    p.add_argument("--max-updates", type=int, default=None, help="optimizer steps (default 4500)")
+    p.add_argument("--max-time", type=float, default=None, help="wall-clock budget in seconds")
+    p.add_argument("--seed", type=int, default=None, help="seed (default 0)")
+    p.add_argument("--lr", type=float, default=None, help="Adam learning rate (default 1e-3)")
+    p.add_argument("--batch-episodes", type=int, default=None, help="episodes per batch (default 32)")
+    p.add_argument("--chunk-len", type=int, default=None, help="truncated-BPTT chunk (default 50)")
+    p.add_argument("--eval-every", type=int, default=None, help="updates between holdout checks (default 200)")
+    p.add_argument("--patience", type=int, default=None, help="holdout checks without gain before stopping (default 8)")
+    p.add_argument("--action-weight", type=float, default=None, help="lambda of the action loss (default 0.01)")
+    p.add_argument("--embedding-size", type=int, default=None, help="size of z (default 128)")
+    p.add_argument("--logger", choices=["csv", "wandb", "tensorboard", "none"], default="csv",
+                   help="metrics logger; wandb runs offline unless WANDB_MODE says otherwise")
+    p.add_argument("--run-dir", default=None, help="checkpoints and logs (default: OUT without suffix)")
+    p.add_argument("--checkpoint-every", type=_count, default=None, metavar="N",
+                   help="updates between trainer checkpoints (RUN_DIR/last.pt; default 1000; 0: only at "
+                        "the end and at Ctrl-C)")
+    p.add_argument("--resume", default=None, metavar="CKPT", help="continue from a trainer checkpoint (last.pt)")
+    def add_ope(p):
+        p.add_argument("--model", required=True, help="a model file from `train`")
+        p.add_argument("--policy", action="append", required=True, metavar="SPEC",
+                       help="a target policy (repeatable; syntax below)")
+        p.add_argument("--policy-factory", default=None, metavar="MODULE:FUNCTION",
+                       help="builds the module of every PATH.pt policy that holds a state_dict "
+                            "(spec syntax below; MODULE is imported: your own code)")
+        p.add_argument("--env", default=None, help="gymnasium id (default: the one the model was trained on)")
+        p.add_argument("--num-rollouts", "--rollouts", type=_positive_int, default=10, help="imagined rollouts per policy")
+        p.add_argument("--max-steps", "--horizon", type=_positive_int, default=1000, help="steps per imagined rollout")
+        p.add_argument("--gamma", type=_discount, default=DEFAULT_GAMMA, help="discount")
+        p.add_argument("--seed", type=int, default=0, help="seed of start states and stochastic policies")
+        p.add_argument("--sample", action="store_true", help="sample model predictions instead of the mean")
+        p.add_argument("--data", default=None,
+                       help="dataset whose episode starts seed the rollouts (default: the model's own)")
+        p.add_argument("--real-starts", action="store_true",
+                       help="start from the real env's reset states instead (needs the simulator)")
+        p.add_argument("--json", default=None, help="write the results to this JSON file")
+
+    p = add("evaluate", cmd_evaluate, "Off-policy evaluation: each policy's value inside the model.")
+    add_ope(p)
+    p = add("select", cmd_select, "Offline policy selection: rank policies by model value, pick the best.")
+    add_ope(p)
+    p.add_argument("--true-values", default=None,
+                   help="JSON from `true-value` to report regret@1, rank correlation and error")
+
+    p = add("mpc", cmd_mpc, "Model predictive control (CEM) on a real env with learned models and the "
+                            "true simulator; returns and regrets.")
+    p.add_argument("--model", action="append", default=None, metavar="[NAME=]FILE",
+                   help="a model file to plan with (repeatable, e.g. PCM=pcm.pt --model PAM=pam.pt)")
+    p.add_argument("--env", required=True, help="gymnasium id, e.g. HalfCheetah-v5")
+    p.add_argument("--episodes", type=int, default=1, help="episodes per model")
+    p.add_argument("--steps", type=int, default=100, help="real steps per episode")
+    # names as in torchrl.modules.CEMPlanner; the old short names stay as aliases
+    p.add_argument("--planning-horizon", "--horizon", type=int, default=30,
+                   help="planning horizon (paper: 30)")
+    p.add_argument("--num-candidates", "--candidates", type=int, default=500,
+                   help="CEM candidates per iteration (paper: 500)")
+    p.add_argument("--top-k", "--elites", type=int, default=50, help="CEM elites (paper: 50)")
+    p.add_argument("--optim-steps", "--iterations", type=int, default=25,
+                   help="CEM iterations (paper: 25)")
+    p.add_argument("--particles", type=int, default=1, help="sampled predictions per candidate")
+    p.add_argument("--no-true", action="store_true", help="skip planning with the true simulator")
+    p.add_argument("--no-regret", action="store_true", help="skip the regret measurement")
+    p.add_argument("--regret-every", type=int, default=1, help="measure the regret every N real steps")
+    p.add_argument("--seed", type=int, default=0, help="seed")
+    p.add_argument("--json", default=None, help="write the results to this JSON file")
+    return parser
