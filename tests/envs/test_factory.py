@@ -47,9 +47,13 @@ def test_building_envs_never_imports_legacy_gym():
         "env = make_env('Hopper-v5', num_envs=2, seed=0); env.rollout(3)\n"
         "print('legacy gym imported:', 'gym' in sys.modules)\n"
     )
-    out = _run(["-c", code])
+    _assert_no_gym(_run(["-c", code]))
+
+
+def _assert_no_gym(out, imported_line=True):
     assert out.returncode == 0, out.stderr
-    assert "legacy gym imported: False" in out.stdout
+    if imported_line:
+        assert "legacy gym imported: False" in out.stdout
     assert "unmaintained" not in (out.stdout + out.stderr).lower()
 
 
@@ -62,16 +66,12 @@ def test_a_command_prints_no_gym_banner():
         "print('legacy gym imported:', 'gym' in sys.modules)\n"
         "sys.exit(rc)\n"
     )
-    out = _run(["-c", code])
-    assert out.returncode == 0, out.stderr
-    assert "legacy gym imported: False" in out.stdout
-    assert "unmaintained" not in (out.stdout + out.stderr).lower()
+    _assert_no_gym(_run(["-c", code]))
     # the console command as a user types it
     out = _run(["-m", "torchrl_pcm.cli", "true-value", "--env", "Hopper-v5", "--policy", "builtin:hopper_ars_010",
                 "--episodes", "1", "--max-steps", "5"])
-    assert out.returncode == 0, out.stderr
+    _assert_no_gym(out, imported_line=False)
     assert "hopper_ars_010" in out.stdout
-    assert "unmaintained" not in (out.stdout + out.stderr).lower()
 
 
 def test_a_later_import_gym_still_works():

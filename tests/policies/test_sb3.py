@@ -11,14 +11,6 @@ sb3 = pytest.importorskip("stable_baselines3")
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize  # noqa: E402
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _obs(n, dim, scale=3.0, seed=0):
     return (np.random.default_rng(seed).standard_normal((n, dim)) * scale).astype(np.float32)
 

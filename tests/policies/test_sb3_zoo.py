@@ -36,14 +36,6 @@ RUNS = [pytest.param(run, env, ref, id=run) for (run, env), ref in _ROWS] or [
 BANNER = "unmaintained"  # gym's import-time notice
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 # ---------------------------------------------------------------- independent references (trusted)
 class _GymAsGymnasium(pickle.Unpickler):
     """Plain pickle (these are trusted test files) with gym's spaces read as gymnasium's."""
