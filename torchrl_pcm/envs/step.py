@@ -4,8 +4,9 @@
 ``ModelBasedEnvBase`` as its ``world_model``: ``PCMEnv._step`` is TorchRL's own (clone, call this
 module, keep the observation/reward/done keys), OPE's batched driver
 (:meth:`PCMEnv.lean_rollout <torchrl_pcm.envs.PCMEnv.lean_rollout>`) calls it once per step, and
-the MPC planner scores candidates through that same driver. So clamping, the non-finite guard,
-termination, step counting and truncation exist once.
+the MPC planner scores candidates with :meth:`ImaginedStep.plan_returns`, a loop over the same
+rules on plain tensors (:meth:`ImaginedStep.transition`, which :meth:`ImaginedStep.forward`
+wraps). So clamping, the non-finite guard, termination, step counting and truncation exist once.
 """
 
 from __future__ import annotations
