@@ -4,37 +4,29 @@
 runs (and so :func:`torchrl_pcm.evaluate`): each step it asks the policy (or a planned action
 sequence) for actions, calls ``env.step_module`` on a TensorDict and carries its output, keeping
 finished rows absorbing. The step's rules live in :class:`~torchrl_pcm.envs.ImaginedStep` only.
-
-With ``compact`` (the default for 1-D batches with mean predictions) finished rows leave the
-batch: each step only the still-alive rows are stepped and passed to the policies, and the
-``[*B, T]`` trajectory is assembled at the end with the finished rows' absorbing entries filled
-in, so it has the same layout and values as without compaction (up to float rounding: CPU
-kernels may round a row differently at another batch size or position).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule
 
-from torchrl_pcm.envs.policy_caller import PolicyCaller
-from torchrl_pcm.keys import ACTION, EMBEDDING, HIDDEN, IS_INIT, NONFINITE, OBSERVATION
+from torchrl_pcm.keys import ACTION, EMBEDDING, HIDDEN, IS_INIT, NONFINITE, OBSERVATION, STEP_COUNT
 
 __all__ = ["lean_rollout"]
 
 # the encoder state is dropped from rollout records unless asked for (memory: B*T*layers*H)
 _ENCODER_KEYS = (HIDDEN, EMBEDDING)
-# entries of a finished row's "next" that are constant (0 / False) rather than frozen
-_ZERO_KEYS = ("reward", NONFINITE, IS_INIT)
 
 
 @torch.no_grad()
 def lean_rollout(env, policy=None, max_steps: int | None = None, tensordict: TensorDictBase | None = None,
                  *, actions: torch.Tensor | None = None, batch_size=None,
                  break_when_all_done: bool = True, keep_hidden: bool = False,
-                 callback: Callable[[int], None] | None = None, compact: bool | None = None) -> TensorDict:
+                 callback: Callable[[int], None] | None = None) -> TensorDict:
     """See :meth:`PCMEnv.lean_rollout <torchrl_pcm.envs.PCMEnv.lean_rollout>` (same arguments).
 
     Examples:
@@ -59,28 +51,17 @@ def lean_rollout(env, policy=None, max_steps: int | None = None, tensordict: Ten
             f"lean_rollout: actions must be [{', '.join(map(str, shape))}, >= {max_steps}, "
             f"act_dim], got {list(actions.shape)}"
         )
-    act = PolicyCaller(policy, shape, tensordict) if actions is None else None
+    act = _PolicyCaller(policy, shape, tensordict) if actions is None else None
     step = env.step_module
     state_keys = list(env.state_spec.keys(True, True)) + [IS_INIT, NONFINITE, "done",
                                                           "terminated", "truncated"]
     start = tensordict.select(*state_keys, strict=False).to(env.device)
     # entries the start lacks (e.g. only observation and encoder state given) start fresh
     td = step.reset_state(start.get(OBSERVATION)).update(start)
-    drop = _ENCODER_KEYS if not keep_hidden and env.model.policy_conditioned else ()
-    if compact is None:
-        compact = not step.sample  # sampled predictions: each row keeps its noise
-    if compact and len(shape) == 1:
-        return _compact_rollout(step, td, act, actions, max_steps, break_when_all_done, drop,
-                                callback, env.model.act_dim)
     alive = ~td.get("done").squeeze(-1)
     records = []
-    last = None
     for t in range(max_steps):
-        a = actions[..., t, :] if act is None else act(td)
-        if act is not None and not bool(alive.all()):  # a finished row's action stays frozen
-            a = torch.where(alive.unsqueeze(-1), a, torch.zeros_like(a) if last is None else last)
-        last = a
-        td.set(ACTION, a)
+        td.set(ACTION, actions[..., t, :] if act is None else act(td))
         nxt = step(td.clone(recurse=False))
         del nxt[ACTION]
         if not bool(alive.all()):  # finished rows are absorbing
@@ -94,9 +75,10 @@ def lean_rollout(env, policy=None, max_steps: int | None = None, tensordict: Ten
         td = nxt.clone(recurse=False)
         del td["reward"]
         record.set("next", nxt)
-        for key in drop:  # in place: these tensordicts are ours
-            del record[key]
-            del nxt[key]
+        if not keep_hidden and env.model.policy_conditioned:
+            for key in _ENCODER_KEYS:  # in place: these tensordicts are ours
+                del record[key]
+                del nxt[key]
         records.append(record)
         if callback is not None:
             callback(t)
@@ -105,87 +87,59 @@ def lean_rollout(env, policy=None, max_steps: int | None = None, tensordict: Ten
     return torch.stack(records, len(shape))
 
 
-def _compact_rollout(step, td: TensorDict, act: PolicyCaller | None, actions, max_steps: int,
-                     break_when_all_done: bool, drop, callback, act_dim: int) -> TensorDict:
-    """The driver loop on a 1-D batch whose finished rows leave it; see :func:`lean_rollout`."""
-    n = td.batch_size[0]
-    start = td
-    frozen = td.clone()  # each row's last root state (finished rows: their absorbing state)
-    rows = (~td.get("done").squeeze(-1)).nonzero().squeeze(-1)
-    last_action = None  # each row's last action (finished rows keep it)
-    cur = td if rows.numel() == n else td[rows]
-    nexts, acts, steps_rows = [], [], []
-    steps = 0
-    for t in range(max_steps):
-        if rows.numel() == 0:  # every row is done (here only at t = 0 if breaking): fill only
-            steps = t + 1
-            if callback is not None:
-                callback(t)
-            if break_when_all_done:
-                break
-            continue
-        a = actions[rows, t, :] if act is None else act.compact(cur, rows, frozen)
-        cur.set(ACTION, a)
-        nxt = step(cur.clone(recurse=False))
-        del nxt[ACTION]
-        nexts.append(nxt)
-        acts.append(a)
-        steps_rows.append(rows)
-        steps = t + 1
-        if last_action is None:
-            last_action = torch.zeros((n, *a.shape[1:]), dtype=a.dtype, device=a.device)
-        cur = nxt.clone(recurse=False)
-        del cur["reward"]
-        finished = nxt.get("done").squeeze(-1)
-        if bool(finished.any()):
-            gone = rows[finished]
-            frozen[gone] = cur[finished]
-            last_action[gone] = a[finished]
-            keep = ~finished
-            rows = rows[keep]
-            cur = cur[keep]
-            if act is not None:
-                act.drop(keep)
-        if callback is not None:
-            callback(t)
-        if break_when_all_done and rows.numel() == 0:
-            break
-    if not nexts:  # every row was done at the start: nothing was stepped
-        empty = start[:0].clone()
-        nexts = [empty.set("reward", torch.zeros((0, 1), device=empty.device))]
-        acts = [torch.zeros((0, act_dim), device=empty.device)]
-        steps_rows = [rows]
-    return _assemble(start, frozen, nexts, acts, steps_rows, steps, actions, last_action, drop)
+class _PolicyCaller:
+    """Calls one policy, or ``P`` policies on equal row slices, on the rollout's root state."""
+
+    def __init__(self, policy, shape: torch.Size, start: TensorDictBase):
+        policies = list(policy) if isinstance(policy, Sequence) else [policy]
+        if len(policies) > 1 and (len(shape) != 1 or shape[0] % len(policies) != 0):
+            raise ValueError(
+                f"with {len(policies)} policies the start tensordict must be 1-D with a "
+                f"multiple of {len(policies)} rows, got batch {list(shape)}"
+            )
+        n = shape[0] // len(policies) if len(policies) > 1 else None
+        self.slices = [slice(p * n, (p + 1) * n) for p in range(len(policies))] if n else [None]
+        self.policies = policies
+        self.fast = [_plain_observation_module(p) for p in policies]
+        # a policy's own keys in the start (e.g. a recurrent primer's state) reach its first call
+        env_keys = {OBSERVATION, ACTION, "next", "done", "terminated", "truncated", IS_INIT,
+                    STEP_COUNT, "pcm", "_reset", "_step"}
+        extra = start.exclude(*env_keys)
+        self.carry = [extra if s is None else extra[s] for s in self.slices]
+
+    def __call__(self, td: TensorDictBase) -> torch.Tensor:
+        out = []
+        for p, (policy, s) in enumerate(zip(self.policies, self.slices)):
+            if self.fast[p] is not None:
+                out.append(self.fast[p](td.get(OBSERVATION) if s is None else td.get(OBSERVATION)[s]))
+                continue
+            sub = (td if s is None else td[s]).clone(recurse=False).exclude(NONFINITE)
+            sub.update(self.carry[p])
+            sub = policy(sub)
+            out.append(sub.get(ACTION))
+            nxt = sub.get("next", None)
+            if nxt is not None:  # recurrent policies write their next state under "next"
+                self.carry[p] = self.carry[p].clone(recurse=False).update(nxt)
+        return out[0] if len(out) == 1 else torch.cat(out, 0)
 
 
-def _assemble(start, frozen, nexts, acts, steps_rows, steps, actions, last_action, drop) -> TensorDict:
-    """The ``[N, T]`` trajectory from the compacted steps, finished rows filled in as absorbing."""
-    n, dev = start.batch_size[0], start.device
-    out = TensorDict({}, batch_size=[n, steps], device=dev)
-    flat = torch.cat([r * steps + t for t, r in enumerate(steps_rows)])
-    stepped = torch.cat(nexts, 0)
-    for key in stepped.keys(True, True):
-        if key in drop:
-            continue
-        value = stepped.get(key)
-        tail = value.shape[1:]
-        if key in _ZERO_KEYS:
-            full = torch.zeros((n * steps, *tail), dtype=value.dtype, device=dev)
-        else:  # finished rows: their last state repeated; alive rows are all overwritten below
-            full = frozen.get(key).unsqueeze(1).expand(n, steps, *tail).reshape(n * steps, *tail)
-        full = full.index_copy(0, flat, value).reshape(n, steps, *tail)
-        out.set(("next", *key) if isinstance(key, tuple) else ("next", key), full)
-        if key != "reward":  # the root at step t is the next state of step t - 1
-            out.set(key, torch.cat([start.get(key).unsqueeze(1), full[:, :-1]], 1))
-    if actions is not None:
-        out.set(ACTION, actions[:, :steps])
-    else:
-        a = torch.cat(acts, 0)
-        if last_action is None:
-            last_action = torch.zeros((n, *a.shape[1:]), dtype=a.dtype, device=dev)
-        full = last_action.unsqueeze(1).expand(n, steps, *a.shape[1:]).reshape(n * steps, *a.shape[1:])
-        out.set(ACTION, full.index_copy(0, flat, a).reshape(n, steps, *a.shape[1:]))
-    return out
+def _plain_observation_module(policy):
+    """``policy.module`` if ``policy`` is a plain ``TensorDictModule`` mapping observation -> action.
+
+    Calling the inner module directly skips TensorDictModule's per-call overhead (tensordict
+    0.14 routes every output through ``TensorDict.from_any``, ~0.1-0.4 ms per call) and computes
+    exactly the same action. Anything else (subclasses, probabilistic or recurrent policies,
+    other keys) is called through its TensorDict interface.
+    """
+    if type(policy) is not TensorDictModule:
+        return None
+    if policy.method is not None or getattr(policy, "_kwargs", None) is not None:
+        return None
+    if list(policy.in_keys) != ["observation"] or list(policy.out_keys) != ["action"]:
+        return None
+    if policy.method_kwargs:
+        return None
+    return policy.module
 
 
 def _as_size(batch_size) -> torch.Size:

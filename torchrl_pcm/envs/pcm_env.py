@@ -291,15 +291,13 @@ class PCMEnv(ModelBasedEnvBase):
         break_when_all_done: bool = True,
         keep_hidden: bool = False,
         callback: Callable[[int], None] | None = None,
-        compact: bool | None = None,
     ) -> TensorDict:
         """A whole batched rollout that calls the env's one step in a plain loop (no ``EnvBase.step``).
 
-        Rows are absorbing after their first ``done``: observation, step count and (with a
-        policy) action frozen, reward 0, done flags stay ``True``. Up to each row's first done
-        the result equals ``env.rollout(max_steps, policy, tensordict=start, auto_reset=False,
-        break_when_any_done=False)`` (the test suite checks this). Runs under
-        ``torch.no_grad()``.
+        Rows are absorbing after their first ``done``: observation frozen, reward 0, done flags
+        stay ``True``. Up to each row's first done the result equals ``env.rollout(max_steps,
+        policy, tensordict=start, auto_reset=False, break_when_any_done=False)`` (the test suite
+        checks this). Runs under ``torch.no_grad()``.
 
         Args:
             policy: a TensorDict module writing ``"action"`` (it sees ``"observation"``,
@@ -316,13 +314,6 @@ class PCMEnv(ModelBasedEnvBase):
             break_when_all_done: stop early once every row is done (the result is shorter).
             keep_hidden: also keep the encoder state of every step (memory: ``B*T*layers*H``).
             callback: called with the step index after each step (progress bars).
-            compact: finished rows leave the batch: each step only the alive rows are stepped
-                and given to the policies (a policy whose rows are all done is not called; one
-                that draws random numbers, see :func:`~torchrl_pcm.envs.policy_caller.draws_noise`,
-                is called on all its rows as without compaction). The result is the same up to
-                float rounding. ``None`` (default): compact unless ``sample=True`` (compaction
-                would change which prediction noise each row draws); only 1-D batches are
-                compacted, others run uncompacted.
 
         Returns:
             A TensorDict ``[*B, T]`` laid out as ``env.rollout``'s.
@@ -340,4 +331,4 @@ class PCMEnv(ModelBasedEnvBase):
         """
         return lean_rollout(self, policy, max_steps, tensordict, actions=actions,
                             batch_size=batch_size, break_when_all_done=break_when_all_done,
-                            keep_hidden=keep_hidden, callback=callback, compact=compact)
+                            keep_hidden=keep_hidden, callback=callback)

@@ -125,7 +125,6 @@ def evaluate(
     batch_policies: bool = True,
     max_batch_size: int = 16384,
     horizon: int | None = None,
-    compact: bool | None = None,
 ) -> dict[str, ValueEstimate]:
     """Estimate each policy's value by imagined rollouts in a world model.
 
@@ -154,8 +153,6 @@ def evaluate(
         batch_policies: run several policies in one batched rollout.
         max_batch_size: maximum rows per batched rollout.
         horizon: deprecated name of ``max_steps``.
-        compact: finished rollouts leave the batch (see :meth:`PCMEnv.lean_rollout
-            <torchrl_pcm.envs.PCMEnv.lean_rollout>`); ``None``: unless ``sample``.
 
     Returns:
         ``{name: ValueEstimate}`` in the order of ``policies`` (value, stderr, bootstrap CI,
@@ -245,8 +242,7 @@ def evaluate(
                     bar.update(max_steps)
                 else:
                     traj = env.lean_rollout([policies[n] for n in chunk] if len(chunk) > 1
-                                            else policies[chunk[0]], max_steps, start, callback=tick,
-                                            compact=compact)
+                                            else policies[chunk[0]], max_steps, start, callback=tick)
                 bar.update(max_steps - done_steps[0])
                 disc, undisc, lengths, bad = rollout_returns(traj, gamma)
                 for i, name in enumerate(chunk):

@@ -66,10 +66,6 @@ def _bounds(low, high) -> tuple[torch.Tensor, torch.Tensor]:
 class _SeededModule(TensorDictModuleBase):
     """Base class: an own, device-aware generator stream per device."""
 
-    # draws random numbers per row at each call: rollouts never compact its rows away
-    draws_noise = True
-    rowwise = True
-
     def __init__(self, seed: int):
         super().__init__()
         self.seed = _check_seed(seed)
@@ -204,8 +200,6 @@ class ParameterNoise(_Wrapper):
         >>> perturbed = ParameterNoise(base, std=0.05, seed=0)  # doctest: +SKIP
     """
 
-    draws_noise = False  # the noise is drawn once, at construction
-
     def __init__(self, policy, std: float, seed: int = 0):
         super().__init__(policy, seed)
         self.std = _check_number("std", std, low=0.0)
@@ -293,8 +287,6 @@ class ZeroPolicy(TensorDictModuleBase):
         >>> ZeroPolicy(3)(TensorDict(observation=torch.zeros(4, 11), batch_size=[4]))["action"].sum()
         tensor(0.)
     """
-
-    rowwise = True
 
     def __init__(self, act_dim: int):
         super().__init__()

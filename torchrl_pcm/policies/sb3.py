@@ -185,8 +185,6 @@ class SB3PolicyNet(nn.Module):
         torch.Size([5, 1])
     """
 
-    rowwise = True
-
     def __init__(self, mlp: nn.Module, low, high, squash: bool, obs_shape,
                  stats: VecNormalizeStats | None = None, time_feature: int | None = None):
         super().__init__()

@@ -35,8 +35,6 @@ __all__ = ["FORMAT", "MLPPolicyNet", "load_policy", "resolve_policy_paths"]
 
 
 class _Clip(nn.Module):
-    rowwise = True  # rollouts may compact finished rows away (torchrl_pcm.envs.policy_caller)
-
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return x.clamp(-1.0, 1.0)
 
@@ -68,8 +66,6 @@ class MLPPolicyNet(nn.Module):
         >>> timed(torch.zeros(3, 4), torch.zeros(3, 1, dtype=torch.long)).shape
         torch.Size([3, 2])
     """
-
-    rowwise = True
 
     def __init__(
         self,
