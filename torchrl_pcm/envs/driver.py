@@ -26,6 +26,7 @@ _ENCODER_KEYS = (HIDDEN, EMBEDDING)
 def lean_rollout(env, policy=None, max_steps: int | None = None, tensordict: TensorDictBase | None = None,
                  *, actions: torch.Tensor | None = None, batch_size=None,
                  break_when_all_done: bool = True, keep_hidden: bool = False,
+                 compact: bool | None = None,
                  callback: Callable[[int], None] | None = None) -> TensorDict:
     """See :meth:`PCMEnv.lean_rollout <torchrl_pcm.envs.PCMEnv.lean_rollout>` (same arguments).
 
@@ -59,17 +60,31 @@ def lean_rollout(env, policy=None, max_steps: int | None = None, tensordict: Ten
     # entries the start lacks (e.g. only observation and encoder state given) start fresh
     td = step.reset_state(start.get(OBSERVATION)).update(start)
     alive = ~td.get("done").squeeze(-1)
+    if compact is None:  # sampled predictions: every row keeps its own noise draws
+        compact = not step.sample
+    compact = compact and len(shape) == 1
     records = []
     for t in range(max_steps):
         td.set(ACTION, actions[..., t, :] if act is None else act(td))
-        nxt = step(td.clone(recurse=False))
-        del nxt[ACTION]
-        if not bool(alive.all()):  # finished rows are absorbing
-            frozen = nxt.clone(recurse=False).update(
-                td.select(*state_keys, strict=False).exclude(IS_INIT))
-            frozen.set("reward", torch.zeros_like(nxt.get("reward")))
-            frozen.set(NONFINITE, torch.zeros_like(nxt.get(NONFINITE)))
-            nxt = nxt.where(alive, frozen)
+        if bool(alive.all()):
+            nxt = step(td.clone(recurse=False))
+            del nxt[ACTION]
+        else:  # finished rows are absorbing; with ``compact`` only the alive rows are stepped
+            # a copy: ``td`` shares its tensors with the previous step's record
+            nxt = td.select(*state_keys, strict=False).exclude(IS_INIT).clone()
+            nxt.set("reward", torch.zeros(*shape, 1, device=td.device))
+            nxt.set(IS_INIT, torch.zeros_like(nxt.get("done")))
+            nxt.set(NONFINITE, torch.zeros_like(nxt.get("done")))
+            if compact:
+                rows = alive.nonzero().squeeze(-1)
+                if rows.numel():
+                    stepped = step(td[rows])
+                    del stepped[ACTION]
+                    nxt[rows] = stepped
+            else:
+                stepped = step(td.clone(recurse=False))
+                del stepped[ACTION]
+                nxt = stepped.where(alive, nxt)
         alive = alive & ~nxt.get("done").squeeze(-1)
         record = td
         td = nxt.clone(recurse=False)

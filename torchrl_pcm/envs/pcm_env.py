@@ -290,6 +290,7 @@ class PCMEnv(ModelBasedEnvBase):
         batch_size=None,
         break_when_all_done: bool = True,
         keep_hidden: bool = False,
+        compact: bool | None = None,
         callback: Callable[[int], None] | None = None,
     ) -> TensorDict:
         """A whole batched rollout that calls the env's one step in a plain loop (no ``EnvBase.step``).
@@ -313,6 +314,11 @@ class PCMEnv(ModelBasedEnvBase):
             batch_size: rows to reset when ``tensordict`` is not given.
             break_when_all_done: stop early once every row is done (the result is shorter).
             keep_hidden: also keep the encoder state of every step (memory: ``B*T*layers*H``).
+            compact: step only the rows still alive (a 1-D batch; the policy still sees every
+                row, so its actions and noise are unchanged). Default: on for mean predictions,
+                off with ``sample=True`` (compaction would change which noise a row draws).
+                Results equal the uncompacted ones up to float rounding (a batched matmul's
+                result depends slightly on the batch's size).
             callback: called with the step index after each step (progress bars).
 
         Returns:
@@ -331,4 +337,4 @@ class PCMEnv(ModelBasedEnvBase):
         """
         return lean_rollout(self, policy, max_steps, tensordict, actions=actions,
                             batch_size=batch_size, break_when_all_done=break_when_all_done,
-                            keep_hidden=keep_hidden, callback=callback)
+                            keep_hidden=keep_hidden, compact=compact, callback=callback)

@@ -124,6 +124,7 @@ def evaluate(
     exploration_type=None,
     batch_policies: bool = True,
     max_batch_size: int = 16384,
+    compact: bool | None = None,
     horizon: int | None = None,
 ) -> dict[str, ValueEstimate]:
     """Estimate each policy's value by imagined rollouts in a world model.
@@ -152,6 +153,8 @@ def evaluate(
         exploration_type: e.g. ``ExplorationType.DETERMINISTIC``; ``None`` keeps the caller's.
         batch_policies: run several policies in one batched rollout.
         max_batch_size: maximum rows per batched rollout.
+        compact: step only the rollouts still running (see :meth:`PCMEnv.lean_rollout
+            <torchrl_pcm.envs.PCMEnv.lean_rollout>`; default: on unless predictions are sampled).
         horizon: deprecated name of ``max_steps``.
 
     Returns:
@@ -242,7 +245,8 @@ def evaluate(
                     bar.update(max_steps)
                 else:
                     traj = env.lean_rollout([policies[n] for n in chunk] if len(chunk) > 1
-                                            else policies[chunk[0]], max_steps, start, callback=tick)
+                                            else policies[chunk[0]], max_steps, start,
+                                            compact=compact, callback=tick)
                 bar.update(max_steps - done_steps[0])
                 disc, undisc, lengths, bad = rollout_returns(traj, gamma)
                 for i, name in enumerate(chunk):
