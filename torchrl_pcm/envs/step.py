@@ -171,14 +171,15 @@ class ImaginedStep(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         state = None
         if self.model.policy_conditioned:
-            if HIDDEN not in tensordict.keys(True) or EMBEDDING not in tensordict.keys(True):
+            try:
+                state = tensordict.get("pcm").select("hidden", "embedding")
+            except (AttributeError, KeyError):  # no "pcm" entry, or one without the state
                 raise KeyError(
                     f"a PCM step needs the encoder state {HIDDEN} and {EMBEDDING} in its input "
                     "(found keys: " + ", ".join(map(str, tensordict.keys(True, True))) + "); reset "
                     "the PCMEnv to create it, or track it on a real env with "
                     "torchrl_pcm.envs.EncoderStateTracker(model)"
-                )
-            state = tensordict.get("pcm").select("hidden", "embedding")
+                ) from None
         action, nxt, next_state = self.transition(
             tensordict.get(OBSERVATION), tensordict.get(ACTION), state, tensordict.get(STEP_COUNT, None))
         # the executed action is the clamped one (the input is a copy the caller owns)
