@@ -20,7 +20,7 @@ Run from the repository root (a few minutes on 2 CPU cores)::
         --data runs/evaluate_checkpoints/data --model runs/evaluate_checkpoints/pcm.pt
     # seconds, for a smoke test:
     python examples/evaluate_checkpoints.py --episodes 2 --max-steps 50 --max-updates 20 \\
-        --horizon 20 --rollouts 2 --true-values --true-value-episodes 1
+        --eval-max-steps 20 --num-rollouts 2 --true-values --true-value-episodes 1
 
 The dataset and model are saved under ``--out`` (``data/``, ``pcm.pt``), so a second run can
 reuse them with ``--data`` / ``--model``. The defaults train only briefly (a CPU budget): expect
@@ -67,8 +67,8 @@ class Args:
     max_steps: int = _args.arg(1000, "dataset episode length limit")
     max_updates: int = _args.arg(1500, "PCM training updates")
     hidden_size: int = _args.arg(128, "PCM dynamics width (the paper uses 200; smaller trains faster on a CPU)")
-    rollouts: int = _args.arg(10, "imagined rollouts per checkpoint")
-    horizon: int = _args.arg(1000, "imagined (and real) steps per rollout")
+    num_rollouts: int = _args.arg(10, "imagined rollouts per checkpoint", aliases=("--rollouts",))
+    eval_max_steps: int = _args.arg(1000, "imagined (and real) steps per rollout", aliases=("--horizon",))
     gamma: float = _args.arg(DEFAULT_GAMMA, "discount")
     deterministic: bool = _args.arg(True, "act with the policy's mode (matters for stochastic actors)")
     sample: bool = _args.arg(False, "sample imagined steps from the model's predicted Gaussian, not its mean")
@@ -180,7 +180,7 @@ def main(a: Args) -> dict:
     # starting states (and model noise with --sample), not the model's own error, so expect the
     # true value to fall outside it when the model is off.
     mode = ExplorationType.DETERMINISTIC if a.deterministic else ExplorationType.RANDOM
-    estimates = torchrl_pcm.evaluate(model, checkpoints, num_rollouts=a.rollouts, max_steps=a.horizon,
+    estimates = torchrl_pcm.evaluate(model, checkpoints, num_rollouts=a.num_rollouts, max_steps=a.eval_max_steps,
                                      gamma=a.gamma, seed=a.seed, progress=a.progress,
                                      exploration_type=mode, sample=a.sample)
 
@@ -190,7 +190,7 @@ def main(a: Args) -> dict:
     if a.true_values:
         with set_exploration_type(mode):
             truth = {n: true_value(a.env_id, p, a.true_value_episodes, gamma=a.gamma,
-                                   max_steps=a.horizon, seed=a.seed, name=n)
+                                   max_steps=a.eval_max_steps, seed=a.seed, name=n)
                      for n, p in checkpoints.items()}
 
     head = "| checkpoint | PCM estimate | 95% CI | mean length |"

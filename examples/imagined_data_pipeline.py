@@ -20,7 +20,7 @@ Run from the repository root (a few minutes on 2 CPU cores)::
         --data runs/evaluate_checkpoints/data
     # seconds, for a smoke test:
     python examples/imagined_data_pipeline.py --episodes 2 --max-steps 50 --max-updates 20 \\
-        --horizon 15 --num-envs 8 --frames 320 --frames-per-batch 160 --sac-updates 2 --batch-size 32
+        --imagined-max-steps 15 --num-envs 8 --frames 320 --frames-per-batch 160 --sac-updates 2 --batch-size 32
 
 Facts this relies on (see ``torchrl_pcm/envs/pcm_env.py``):
 
@@ -71,8 +71,9 @@ class Args:
     starts: str = _args.arg("episode", "imagined rollouts start at dataset episode starts ('episode') "
                                  "or at any dataset state ('any', MBPO-style branching)")
     num_envs: int = _args.arg(64, "imagined rollouts side by side (the PCMEnv batch size)")
-    horizon: int = _args.arg(15, "imagined episode length: rows are truncated after this many steps "
-                            "(MBPO uses 1 to 15 on Hopper)")
+    imagined_max_steps: int = _args.arg(15, "imagined episode length: rows are truncated after this "
+                                        "many steps (MBPO uses 1 to 15 on Hopper)",
+                                        aliases=("--horizon",))
     frames: int = _args.arg(9600, "imagined transitions to collect in total")
     frames_per_batch: int = _args.arg(3200, "transitions per collector batch (a multiple of num_envs)")
     buffer_size: int = _args.arg(100_000, "replay buffer capacity")
@@ -134,9 +135,9 @@ def main(a: Args) -> dict:
         if dataset is None:
             raise ValueError("--starts any needs the dataset: pass --data (the model only keeps episode starts)")
         pool = dataset.data.get("observation")
-    env = torchrl_pcm.PCMEnv(model, pool, max_steps=a.horizon, seed=a.seed, batch_size=[a.num_envs])
+    env = torchrl_pcm.PCMEnv(model, pool, max_steps=a.imagined_max_steps, seed=a.seed, batch_size=[a.num_envs])
     print(f"PCMEnv: batch {list(env.batch_size)}, {pool.shape[0]} possible starts, termination "
-          f"'{env.termination}' ({env.env_id}), truncation after {a.horizon} steps")
+          f"'{env.termination}' ({env.env_id}), truncation after {a.imagined_max_steps} steps")
 
     # 3. A SAC actor and critic, exactly as for a real env: the actor reads only "observation",
     # so the ("pcm", ...) keys pass through it untouched.

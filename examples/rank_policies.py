@@ -20,8 +20,8 @@ Run from the repository root (a few minutes on 2 CPU cores)::
         --policy ../shared/zoo/Hopper-v5/sac --policy ../shared/zoo/Hopper-v5/a2c \\
         --policy ../shared/zoo/Hopper-v5/sac+eps=0.3
     # seconds, for a smoke test:
-    python examples/rank_policies.py --episodes 2 --max-steps 50 --max-updates 20 --horizon 20 \\
-        --rollouts 2 --check --true-value-episodes 1
+    python examples/rank_policies.py --episodes 2 --max-steps 50 --max-updates 20 --eval-max-steps 20 \\
+        --num-rollouts 2 --check --true-value-episodes 1
 
 The candidates are held out of the behaviour data by default (noisy copies collect it), as in
 a real selection problem. A briefly trained model (the default budget) ranks coarsely;
@@ -64,8 +64,8 @@ class Args:
     episodes: int = _args.arg(10, "dataset episodes per behaviour policy")
     max_steps: int = _args.arg(1000, "dataset episode length limit")
     max_updates: int = _args.arg(1500, "PCM training updates")
-    rollouts: int = _args.arg(10, "imagined rollouts per candidate")
-    horizon: int = _args.arg(1000, "imagined (and real) steps per rollout")
+    num_rollouts: int = _args.arg(10, "imagined rollouts per candidate", aliases=("--rollouts",))
+    eval_max_steps: int = _args.arg(1000, "imagined (and real) steps per rollout", aliases=("--horizon",))
     gamma: float = _args.arg(DEFAULT_GAMMA, "discount")
     check: bool = _args.arg(False, "measure true values in the simulator: regret@1 and Spearman")
     true_value_episodes: int = _args.arg(5, "simulator episodes per candidate for --check")
@@ -121,12 +121,12 @@ def main(a: Args) -> dict:
     truth = None
     if a.check:
         truth = {n: true_value(a.env_id, p, a.true_value_episodes, gamma=a.gamma,
-                               max_steps=a.horizon, seed=a.seed, name=n)
+                               max_steps=a.eval_max_steps, seed=a.seed, name=n)
                  for n, p in candidates.items()}
 
     # 4. Rank: every candidate is rolled out from the same seeded starts in one batched call.
-    result = torchrl_pcm.select(model, candidates, true_values=truth, num_rollouts=a.rollouts,
-                                max_steps=a.horizon, gamma=a.gamma, seed=a.seed, progress=a.progress)
+    result = torchrl_pcm.select(model, candidates, true_values=truth, num_rollouts=a.num_rollouts,
+                                max_steps=a.eval_max_steps, gamma=a.gamma, seed=a.seed, progress=a.progress)
     print("\n" + result.table(digits=1))
     print(f"\nselected: {result.best}")
     if truth is not None:

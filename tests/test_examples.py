@@ -33,14 +33,14 @@ TINY_DATA = ["--episodes", "2", "--max-steps", "50", "--max-updates", "20", "--t
 # thread each) by the `runs` fixture: the import of torch/torchrl dominates each run, and on two
 # cores three concurrent runs finish well before three sequential ones.
 RUNS = {
-    "evaluate_checkpoints.py": [*TINY_DATA, "--horizon", "20", "--rollouts", "2", "--true-values",
+    "evaluate_checkpoints.py": [*TINY_DATA, "--eval-max-steps", "20", "--num-rollouts", "2", "--true-values",
                                 "--true-value-episodes", "1"],
-    "rank_policies.py": [*TINY_DATA, "--horizon", "20", "--rollouts", "2", "--check",
+    "rank_policies.py": [*TINY_DATA, "--eval-max-steps", "20", "--num-rollouts", "2", "--check",
                          "--true-value-episodes", "1", "--policy", "builtin:hopper_ars_010",
                          "--policy", "builtin:hopper_ars_300",
                          "--policy", "builtin:hopper_ars_300+gauss=0.5@noisy", "--policy", "zero"],
-    # horizon 15 < 20 steps per collector batch: rows truncate and restart inside a batch
-    "imagined_data_pipeline.py": [*TINY_DATA, "--horizon", "15", "--num-envs", "8", "--frames", "320",
+    # imagined episodes of 15 < 20 steps per collector batch: rows truncate and restart inside a batch
+    "imagined_data_pipeline.py": [*TINY_DATA, "--imagined-max-steps", "15", "--num-envs", "8", "--frames", "320",
                                   "--frames-per-batch", "160", "--sac-updates", "2",
                                   "--batch-size", "32"],
 }
@@ -185,8 +185,9 @@ def test_imagined_data_pipeline(runs):
 
 def test_parse_args_from_dataclass():
     rank = load_script("rank_policies")
-    a = rank.parse_args(["--policy", "random", "--policy", "zero@z", "--check", "--horizon", "7"])
-    assert a.policy == ("random", "zero@z") and a.check is True and a.horizon == 7
+    a = rank.parse_args(["--policy", "random", "--policy", "zero@z", "--check", "--eval-max-steps", "7"])
+    assert a.policy == ("random", "zero@z") and a.check is True and a.eval_max_steps == 7
+    assert rank.parse_args(["--horizon", "9", "--rollouts", "3"]).eval_max_steps == 9  # old names
     assert isinstance(a.gamma, float) and a.behaviour == rank.Args().behaviour  # defaults kept
     assert rank.parse_args(["--no-check"]).check is False
     with pytest.raises(SystemExit):
