@@ -61,6 +61,14 @@ class _Formatter(argparse.RawDescriptionHelpFormatter):
         return text
 
 
+def _add_policy_args(p, help_: str) -> None:
+    """``--policy SPEC`` (repeatable) and ``--policy-factory``: every command that takes policies."""
+    p.add_argument("--policy", action="append", required=True, metavar="SPEC", help=help_)
+    p.add_argument("--policy-factory", default=None, metavar="MODULE:FUNCTION",
+                   help="builds the module of every PATH.pt policy that holds a state_dict "
+                        "(spec syntax below; MODULE is imported: your own code)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="torchrl-pcm", formatter_class=_Formatter,
@@ -125,11 +133,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("collect", cmd_collect, "Collect a multi-policy offline dataset from a real env.")
     p.add_argument("--env", required=True, help="gymnasium id, e.g. Hopper-v5")
-    p.add_argument("--policy", action="append", required=True, metavar="SPEC",
-                   help="a behaviour policy (repeat for several; syntax below)")
-    p.add_argument("--policy-factory", default=None, metavar="MODULE:FUNCTION",
-                   help="builds the module of every PATH.pt policy that holds a state_dict "
-                        "(spec syntax below; MODULE is imported: your own code)")
+    _add_policy_args(p, "a behaviour policy (repeat for several; syntax below)")
     p.add_argument("--episodes", type=_positive_int, default=10, help="episodes per policy")
     p.add_argument("--max-steps", type=_positive_int, default=1000, help="step limit per episode")
     p.add_argument("--seed", type=int, default=0, help="base reset seed")
@@ -138,10 +142,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("true-value", cmd_true_value, "Monte-Carlo value of policies in the real env.")
     p.add_argument("--env", required=True, help="gymnasium id, e.g. Hopper-v5")
-    p.add_argument("--policy", action="append", required=True, metavar="SPEC", help="policy (repeatable)")
-    p.add_argument("--policy-factory", default=None, metavar="MODULE:FUNCTION",
-                   help="builds the module of every PATH.pt policy that holds a state_dict "
-                        "(spec syntax below; MODULE is imported: your own code)")
+    _add_policy_args(p, "policy (repeatable)")
     p.add_argument("--episodes", type=_positive_int, default=10, help="episodes per policy")
     p.add_argument("--gamma", type=_discount, default=DEFAULT_GAMMA, help="discount")
     p.add_argument("--max-steps", type=_positive_int, default=1000, help="step limit per episode")
@@ -171,11 +172,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", default=None, metavar="CKPT", help="continue from a trainer checkpoint (last.pt)")
     def add_ope(p):
         p.add_argument("--model", required=True, help="a model file from `train`")
-        p.add_argument("--policy", action="append", required=True, metavar="SPEC",
-                       help="a target policy (repeatable; syntax below)")
-        p.add_argument("--policy-factory", default=None, metavar="MODULE:FUNCTION",
-                       help="builds the module of every PATH.pt policy that holds a state_dict "
-                            "(spec syntax below; MODULE is imported: your own code)")
+        _add_policy_args(p, "a target policy (repeatable; syntax below)")
         p.add_argument("--env", default=None, help="gymnasium id (default: the one the model was trained on)")
         p.add_argument("--num-rollouts", "--rollouts", type=_positive_int, default=10, help="imagined rollouts per policy")
         p.add_argument("--max-steps", "--horizon", type=_positive_int, default=1000, help="steps per imagined rollout")
