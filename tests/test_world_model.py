@@ -145,7 +145,7 @@ def test_pam_has_no_encoder_and_the_same_dynamics_architecture():
     assert pcm_shapes.keys() == pam_shapes.keys()
     for name in pam_shapes:
         if name == "blocks.0.linear.weight":  # the layer where z joins: only z's columns differ
-            assert pcm_shapes[name][1] - pam_shapes[name][1] == 8
+            assert pcm_shapes[name][-1] - pam_shapes[name][-1] == 8
         else:
             assert pcm_shapes[name] == pam_shapes[name], name
     next_obs, reward, _, state = step(pam, torch.randn(2, OBS), torch.rand(2, ACT), None)

@@ -29,6 +29,8 @@ HIDDEN = ("pcm", "hidden")
 EMBEDDING = ("pcm", "embedding")
 #: ``True`` on the imagined step where the model predicted a NaN/inf (that row terminates)
 NONFINITE = ("pcm", "nonfinite")
+#: ensembles: which member an imagined row follows, int64 ``[*B, 1]``
+MEMBER = ("pcm", "member")
 #: the model's termination probability ``[*B, 1]`` (models with a learned termination head)
 TERMINATION_PROB = ("pcm", "termination_prob")
 #: training batches: ``True`` for real (unpadded) steps

@@ -36,6 +36,11 @@ class PCMLoss(LossModule):
     encoder state after the chunk under ``("pcm", "hidden")`` / ``("pcm", "embedding")``
     (``[B, ...]``) for truncated BPTT.
 
+    An ensemble of ``K`` members reads ``[K, B, T]`` chunks, member ``k`` its slice ``k``. Each
+    term is a per-member average and the loss sums them over members, so every member gets the
+    gradient it would get alone; ``member_dynamics_mse`` ``[K]`` holds the members' MSEs and
+    ``dynamics_mse`` their mean.
+
     Examples:
         >>> from torchrl_pcm.world_model import WorldModelConfig
         >>> model = PolicyConditionedWorldModel(WorldModelConfig(obs_dim=3, act_dim=2))
@@ -96,20 +101,25 @@ class PCMLoss(LossModule):
         model = self.model
         obs = tensordict.get(k.observation)
         action = tensordict.get(k.action)
-        if obs.ndim != 3:
+        K = model.ensemble_size
+        if obs.ndim != 3 + (K > 1) or (K > 1 and obs.shape[0] != K):
+            want = "[B, T, obs_dim]" if K == 1 else f"[{K}, B, T, obs_dim] (one slice per member)"
             raise ValueError(
-                f"PCMLoss expects [B, T, obs_dim] chunks, got {k.observation!r} of shape {tuple(obs.shape)}"
+                f"PCMLoss expects {want} chunks, got {k.observation!r} of shape {tuple(obs.shape)}"
             )
+        steps = obs.shape[:-1]
         mask = tensordict.get(k.mask, None)
-        mask = torch.ones(obs.shape[:2], dtype=torch.bool, device=obs.device) if mask is None else mask.bool()
-        mask = mask.reshape(obs.shape[:2])
+        mask = torch.ones(steps, dtype=torch.bool, device=obs.device) if mask is None else mask.bool()
+        mask = mask.reshape(steps)
         valid_next = tensordict.get(k.valid_next, None)
         dyn_mask = mask if valid_next is None else mask & valid_next.reshape(mask.shape).bool()
 
         state = None
         if model.policy_conditioned and k.hidden in tensordict.keys(True):
-            state = TensorDict({"hidden": tensordict.get(k.hidden)[:, 0],
-                                "embedding": tensordict.get(k.embedding)[:, 0]}, batch_size=obs.shape[:1])
+            time_dim = obs.ndim - 2
+            state = TensorDict({"hidden": tensordict.get(k.hidden).select(time_dim, 0),
+                                "embedding": tensordict.get(k.embedding).select(time_dim, 0)},
+                               batch_size=obs.shape[:-2])
         embeddings, last_state = model.sequence(obs, action, state)
         pred = model.predict(obs, action, embeddings)
         target = model.normalize_targets(
@@ -119,27 +129,27 @@ class PCMLoss(LossModule):
         target = torch.where(dyn_mask.unsqueeze(-1), target, torch.zeros_like(target))
         sq_err = (pred.loc - target).pow(2)
         dyn_weight = dyn_mask.to(obs.dtype)
-        n_dyn = dyn_weight.sum().clamp_min(1.0)
-        mse = (sq_err.mean(-1) * dyn_weight).sum() / n_dyn
+        member_mse = _member_means(sq_err.mean(-1), dyn_weight, K)
+        mse = member_mse.sum()
         if self.dynamics_loss == "nll":
             nll = 0.5 * (sq_err * torch.exp(-pred.logvar) + pred.logvar).mean(-1)
-            loss_dynamics = (nll * dyn_weight).sum() / n_dyn
+            loss_dynamics = _member_means(nll, dyn_weight, K).sum()
         else:
             loss_dynamics = mse
         out = {
             "loss_dynamics": loss_dynamics,
             "loss_logvar_bound": self.logvar_bound_weight * model.logvar_clamp.penalty(),
-            "dynamics_mse": mse.detach(),
+            "dynamics_mse": mse.detach() / K,
+            "member_dynamics_mse": member_mse.detach(),
         }
         weight = mask.to(obs.dtype)
-        n = weight.sum().clamp_min(1.0)
         if model.policy_conditioned:
             dist = model.decode(obs, embeddings)
             margin = 1e-3 * (model.action_high - model.action_low)
             clamped = torch.maximum(torch.minimum(action, model.action_high - margin), model.action_low + margin)
-            action_nll = -(dist.log_prob(clamped) * weight).sum() / n
+            action_nll = _member_means(-dist.log_prob(clamped), weight, K).sum()
             out["loss_action"] = self.action_weight * action_nll
-            out["action_nll"] = action_nll.detach()
+            out["action_nll"] = action_nll.detach() / K
         else:
             out["loss_action"] = torch.zeros((), device=obs.device)
         if pred.termination_logit is not None:
@@ -147,11 +157,19 @@ class PCMLoss(LossModule):
             bce = F.binary_cross_entropy_with_logits(
                 pred.termination_logit.squeeze(-1), terminated, reduction="none"
             )
-            out["loss_termination"] = self.termination_weight * (bce * weight).sum() / n
+            out["loss_termination"] = self.termination_weight * _member_means(bce, weight, K).sum()
         result = TensorDict(out, batch_size=[])
         if last_state is not None:
             result.set("pcm", last_state.detach())
         return result
+
+
+def _member_means(values: torch.Tensor, weight: torch.Tensor, ensemble_size: int) -> torch.Tensor:
+    """Weighted means ``[K]`` of ``values`` over each member's steps (``[*steps]``, member first)."""
+    if ensemble_size == 1:
+        return ((values * weight).sum() / weight.sum().clamp_min(1.0)).reshape(1)
+    dims = tuple(range(1, values.ndim))
+    return (values * weight).sum(dims) / weight.sum(dims).clamp_min(1.0)
 
 
 def total_loss(losses: TensorDictBase) -> torch.Tensor:

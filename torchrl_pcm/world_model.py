@@ -21,12 +21,14 @@ from tensordict.nn import TensorDictModuleBase
 from torch.nn import functional as F
 from torchrl.modules import TanhNormal
 
+from torchrl_pcm.ensemble import MemberLayout
 from torchrl_pcm.fileio import atomic_torch_save, read_checkpoint
-from torchrl_pcm.keys import EMBEDDING, HIDDEN, TERMINATION_PROB
+from torchrl_pcm.keys import EMBEDDING, HIDDEN, MEMBER, TERMINATION_PROB
 from torchrl_pcm.nn import PolicyEncoder, ResidualMLP, SoftClampedLogVar
 
 CHECKPOINT_FORMAT = "torchrl-pcm/world-model"
-CHECKPOINT_VERSION = 1
+#: 2 added ensembles (a leading member dimension on every weight); format-1 files still load
+CHECKPOINT_VERSION = 2
 
 
 
@@ -43,6 +45,7 @@ class WorldModelConfig:
         learned_termination: add a termination-probability head to the dynamics.
         action_low, action_high: action bounds (the decoder's tanh-Gaussian support).
         init_max_logvar, init_min_logvar: initial soft bounds of the predicted log-variance.
+        ensemble_size: ``K`` independently initialised members held in batched weights.
     """
 
     obs_dim: int
@@ -61,10 +64,12 @@ class WorldModelConfig:
     action_high: list[float] | float = 1.0
     init_max_logvar: float = 0.5
     init_min_logvar: float = -10.0
+    ensemble_size: int = 1
 
     def __post_init__(self):
         for name in ("obs_dim", "act_dim", "hidden_size", "num_layers", "encoder_hidden_size",
-                     "encoder_layers", "embedding_size", "decoder_hidden_size", "decoder_layers"):
+                     "encoder_layers", "embedding_size", "decoder_hidden_size", "decoder_layers",
+                     "ensemble_size"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"WorldModelConfig.{name} must be a positive int, got {value!r}")
@@ -106,19 +111,20 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
         c = config
         self.obs_dim, self.act_dim = c.obs_dim, c.act_dim
         self.policy_conditioned = c.policy_conditioned
+        self.ensemble_size = K = c.ensemble_size
         cond = c.embedding_size if c.policy_conditioned else 0
         self.dynamics = ResidualMLP(
             c.obs_dim + c.act_dim, 2 * (c.obs_dim + 1) + int(c.learned_termination),
-            c.hidden_size, c.num_layers, c.dropout, cond_dim=cond,
+            c.hidden_size, c.num_layers, c.dropout, cond_dim=cond, ensemble_size=K,
         )
-        self.logvar_clamp = SoftClampedLogVar(c.obs_dim + 1, c.init_max_logvar, c.init_min_logvar)
+        self.logvar_clamp = SoftClampedLogVar(c.obs_dim + 1, c.init_max_logvar, c.init_min_logvar, K)
         if c.policy_conditioned:
             self.encoder = PolicyEncoder(
-                c.obs_dim + c.act_dim, c.encoder_hidden_size, c.encoder_layers, c.embedding_size
+                c.obs_dim + c.act_dim, c.encoder_hidden_size, c.encoder_layers, c.embedding_size, K
             )
             self.decoder = ResidualMLP(
                 c.obs_dim, 2 * c.act_dim, c.decoder_hidden_size, c.decoder_layers, c.dropout,
-                cond_dim=c.embedding_size,
+                cond_dim=c.embedding_size, ensemble_size=K,
             )
         else:
             self.encoder = None
@@ -184,41 +190,53 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
         return torch.cat([delta, (reward - self.reward_mean) / self.reward_std], dim=-1)
 
     # ------------------------------------------------------------------ encoder
-    def initial_state(self, batch_shape: Sequence[int] | torch.Size = ()) -> TensorDict | None:
+    def members(self, batch_shape, member=None) -> MemberLayout:
+        """How a batch meets this model's members (see :class:`~torchrl_pcm.ensemble.MemberLayout`):
+        ``member`` is ``None`` (the first batch dim is the member), indices ``[*B]``, or a layout."""
+        if isinstance(member, MemberLayout):
+            return member
+        return MemberLayout(self.ensemble_size, batch_shape, member)
+
+    def initial_state(self, batch_shape: Sequence[int] | torch.Size = (), member=None) -> TensorDict | None:
         """Encoder state at an episode start: a TensorDict with ``"hidden"`` ``[*B, layers, H]``
-        and ``"embedding"`` ``[*B, E]`` (the entries stored under ``"pcm"``); ``None`` for PAM."""
+        and ``"embedding"`` ``[*B, E]`` (the entries stored under ``"pcm"``); ``None`` for PAM.
+
+        For an ensemble each row gets its member's start state (``member`` as in :meth:`members`).
+        """
         if not self.policy_conditioned:
             return None
         batch_shape = torch.Size(batch_shape)
-        c = self.config
+        layout = self.members(batch_shape, member)
+        c, K = self.config, self.ensemble_size
         ref = self.action_low
-        inputs = torch.zeros(1, 1, c.obs_dim + c.act_dim, device=ref.device, dtype=ref.dtype)
-        hidden = torch.zeros(1, c.encoder_layers, c.encoder_hidden_size, device=ref.device, dtype=ref.dtype)
+        inputs = torch.zeros(K, 1, 1, c.obs_dim + c.act_dim, device=ref.device, dtype=ref.dtype)
+        hidden = torch.zeros(K, 1, c.encoder_layers, c.encoder_hidden_size, device=ref.device, dtype=ref.dtype)
         z, last = self.encoder(inputs, hidden)
         return TensorDict(
-            {"hidden": last[0].expand(*batch_shape, *last.shape[1:]).clone(),
-             "embedding": z.reshape(-1).expand(*batch_shape, c.embedding_size).clone()},
+            {"hidden": layout.rows(last[:, 0]).clone(), "embedding": layout.rows(z[:, 0, 0]).clone()},
             batch_size=batch_shape, device=ref.device,
         )
 
     def encoder_inputs(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         return torch.cat([self.normalize_obs(obs), action], dim=-1)
 
-    def advance(self, state: TensorDictBase | None, obs: torch.Tensor, action: torch.Tensor):
+    def advance(self, state: TensorDictBase | None, obs: torch.Tensor, action: torch.Tensor,
+                member=None):
         """The encoder state after one real or imagined ``(s_t, a_t)``, for any batch dims.
 
         Args:
             state: a TensorDict with ``"hidden"`` and ``"embedding"`` (``None`` for PAM).
             obs, action: ``[*B, obs_dim]`` and ``[*B, act_dim]``.
+            member: for an ensemble, which member each row follows (see :meth:`members`).
         """
         if state is None:
             return None
         batch = obs.shape[:-1]
-        hidden = state.get("hidden")
-        inputs = self.encoder_inputs(obs, action).reshape(-1, 1, self.obs_dim + self.act_dim)
-        z, last = self.encoder(inputs, hidden.reshape(-1, *hidden.shape[-2:]))
+        layout = self.members(batch, member)
+        inputs = layout.pack(self.encoder_inputs(obs, action), 1).unsqueeze(2)
+        z, last = self.encoder(inputs, layout.pack(state.get("hidden"), 2))
         return TensorDict(
-            {"hidden": last.reshape(*batch, *hidden.shape[-2:]), "embedding": z.reshape(*batch, -1)},
+            {"hidden": layout.unpack(last, 2), "embedding": layout.unpack(z[:, :, 0], 1)},
             batch_size=batch, device=obs.device,
         )
 
@@ -226,35 +244,46 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
         """Embeddings for a chunk ``[B, T]`` and the state after it (truncated BPTT / training).
 
         Args:
-            obs, action: ``[B, T, obs_dim]`` and ``[B, T, act_dim]``.
-            state: encoder state at the chunk's first step, batch ``[B]``; ``None`` means the chunk
-                starts its episodes.
+            obs, action: ``[*B, T, obs_dim]`` and ``[*B, T, act_dim]``, with ``*B`` ``[B]``, or
+                ``[K, B]`` for an ensemble (member ``k`` reads slice ``k``).
+            state: encoder state at the chunk's first step, batch ``[*B]``; ``None`` means the
+                chunk starts its episodes.
 
         Returns:
-            ``(embeddings [B, T, E], state after the chunk)``; ``(None, None)`` for PAM.
+            ``(embeddings [*B, T, E], state after the chunk)``; ``(None, None)`` for PAM.
         """
         if not self.policy_conditioned:
             return None, None
-        B = obs.shape[0]
-        state = self.initial_state((B,)) if state is None else state
-        z, last = self.encoder(self.encoder_inputs(obs, action), state.get("hidden"))
-        embeddings = torch.cat([state.get("embedding").unsqueeze(1), z[:, :-1]], dim=1)
-        return embeddings, TensorDict({"hidden": last, "embedding": z[:, -1]}, batch_size=[B],
-                                      device=obs.device)
+        batch = obs.shape[:-2]
+        layout = self.members(batch)
+        state = self.initial_state(batch) if state is None else state
+        z, last = self.encoder(layout.pack(self.encoder_inputs(obs, action), 2),
+                               layout.pack(state.get("hidden"), 2))
+        z = layout.unpack(z, 2)
+        embeddings = torch.cat([state.get("embedding").unsqueeze(-2), z[..., :-1, :]], dim=-2)
+        return embeddings, TensorDict({"hidden": layout.unpack(last, 2), "embedding": z[..., -1, :]},
+                                      batch_size=batch, device=obs.device)
 
     # ------------------------------------------------------------------ dynamics / decoder
-    def predict(self, obs: torch.Tensor, action: torch.Tensor, embedding: torch.Tensor | None):
-        """The dynamics head on normalised inputs: a :class:`DynamicsPrediction`."""
-        out = self.dynamics(torch.cat([self.normalize_obs(obs), action], dim=-1), embedding)
+    def predict(self, obs: torch.Tensor, action: torch.Tensor, embedding: torch.Tensor | None,
+                member=None):
+        """The dynamics head on normalised inputs: a :class:`DynamicsPrediction` (``member``: see
+        :meth:`members`)."""
+        layout = self.members(obs.shape[:-1], member)
+        cond = None if embedding is None else layout.pack(embedding, 1)
+        out = layout.unpack(self.dynamics(layout.pack(torch.cat([self.normalize_obs(obs), action], dim=-1), 1),
+                                          cond), 1)
         d = self.obs_dim + 1
         logit = out[..., 2 * d:] if self.config.learned_termination else None
         return DynamicsPrediction(out[..., :d], self.logvar_clamp(out[..., d:2 * d]), logit)
 
-    def decode(self, obs: torch.Tensor, embedding: torch.Tensor) -> TanhNormal:
+    def decode(self, obs: torch.Tensor, embedding: torch.Tensor, member=None) -> TanhNormal:
         """The policy decoder ``p(a | s, z)`` as a TorchRL ``TanhNormal`` inside the action bounds."""
         if self.decoder is None:
             raise RuntimeError("PAM (policy_conditioned=False) has no policy decoder")
-        loc, raw_scale = self.decoder(self.normalize_obs(obs), embedding).chunk(2, dim=-1)
+        layout = self.members(obs.shape[:-1], member)
+        out = self.decoder(layout.pack(self.normalize_obs(obs), 1), layout.pack(embedding, 1))
+        loc, raw_scale = layout.unpack(out, 1).chunk(2, dim=-1)
         scale = F.softplus(raw_scale) + 1e-4
         return TanhNormal(loc, scale, low=self.action_low, high=self.action_high)
 
@@ -266,8 +295,8 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
     ) -> TensorDictBase:
         """The model's raw one-step prediction, for any batch dims.
 
-        Reads ``"observation"``, ``"action"`` and (PCM) ``("pcm", "hidden")`` /
-        ``("pcm", "embedding")``; writes ``("next", "observation")``, ``("next", "reward")``, the
+        Reads ``"observation"``, ``"action"``, (PCM) ``("pcm", "hidden")`` /
+        ``("pcm", "embedding")`` and (ensembles) ``("pcm", "member")`` ``[*B, 1]``; writes ``("next", "observation")``, ``("next", "reward")``, the
         advanced encoder state under ``("next", "pcm")`` and, with a termination head,
         ``("next", "pcm", "termination_prob")``. Predictions are the Gaussian's mean, or a draw
         from it with ``sample=True``. Nothing is clamped or checked here: the one imagined step
@@ -283,8 +312,10 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
         """
         obs, action = tensordict.get("observation"), tensordict.get("action")
         state = tensordict.get("pcm").select("hidden", "embedding") if self.policy_conditioned else None
+        member = tensordict.get(MEMBER, None)
         next_obs, reward, next_state, termination_prob = self.predict_step(
-            obs, action, state, sample=sample, generator=generator)
+            obs, action, state, sample=sample, generator=generator,
+            member=None if member is None else member[..., 0])
         tensordict.set(("next", "observation"), next_obs)
         tensordict.set(("next", "reward"), reward)
         if next_state is not None:
@@ -294,13 +325,14 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
         return tensordict
 
     def predict_step(self, obs, action, state=None, sample: bool = False,
-                     generator: torch.Generator | None = None):
+                     generator: torch.Generator | None = None, member=None):
         """:meth:`forward` on tensors: ``(next_obs, reward, next_state, termination_prob)``.
 
         ``state`` and ``next_state`` are encoder-state TensorDicts (``None`` for PAM);
-        ``termination_prob`` is ``None`` without a termination head.
+        ``termination_prob`` is ``None`` without a termination head; ``member``: see :meth:`members`.
         """
-        pred = self.predict(obs, action, None if state is None else state.get("embedding"))
+        layout = self.members(obs.shape[:-1], member)
+        pred = self.predict(obs, action, None if state is None else state.get("embedding"), layout)
         loc = pred.loc
         if sample:
             noise = torch.randn(loc.shape, generator=generator, device=loc.device, dtype=loc.dtype)
@@ -308,11 +340,43 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
         next_obs = obs + loc[..., : self.obs_dim] * self.delta_std + self.delta_mean
         reward = loc[..., self.obs_dim:] * self.reward_std + self.reward_mean
         term = None if pred.termination_logit is None else torch.sigmoid(pred.termination_logit)
-        return next_obs, reward, self.advance(state, obs, action), term
+        return next_obs, reward, self.advance(state, obs, action, layout), term
+
+    # ------------------------------------------------------------------ ensembles
+    def member_parameter_names(self) -> list[str]:
+        """State-dict entries with a leading member dimension (every weight; not the statistics)."""
+        return [name for name, _ in self.named_parameters()]
+
+    def upgrade_state_dict(self, state_dict: Mapping) -> dict:
+        """A format-1 (single-model) state dict in this format: each weight gains a member dim."""
+        members = set(self.member_parameter_names())
+        return {k: v.unsqueeze(0) if k in members else v for k, v in state_dict.items()}
+
+    def select_members(self, indices) -> PolicyConditionedWorldModel:
+        """A new model made of the given members (e.g. the elites), in that order.
+
+        Examples:
+            >>> ens = PolicyConditionedWorldModel(WorldModelConfig(obs_dim=3, act_dim=1, ensemble_size=3))
+            >>> one = ens.select_members([2])
+            >>> one.ensemble_size, bool((one.dynamics.input_layer.weight[0] == ens.dynamics.input_layer.weight[2]).all())
+            (1, True)
+        """
+        idx = torch.as_tensor(list(indices), dtype=torch.long)
+        if idx.numel() == 0 or int(idx.min()) < 0 or int(idx.max()) >= self.ensemble_size:
+            raise ValueError(f"member indices must be a non-empty subset of range({self.ensemble_size}), "
+                             f"got {idx.tolist()}")
+        members = set(self.member_parameter_names())
+        model = type(self)(dataclasses.replace(self.config, ensemble_size=idx.numel()))
+        model.load_state_dict({k: v.index_select(0, idx.to(v.device)) if k in members else v
+                               for k, v in self.state_dict().items()})
+        model.env_id = self.env_id
+        model.initial_observations = self.initial_observations
+        return model.to(self.action_low.device).train(self.training)
 
     # ------------------------------------------------------------------ persistence
-    def checkpoint_dict(self) -> dict:
-        """Everything needed to rebuild the model: format tags, config, weights, buffers."""
+    def checkpoint_dict(self, state_dict: Mapping | None = None) -> dict:
+        """Everything needed to rebuild the model: format tags, config, weights, buffers
+        (``state_dict``: other weights of this architecture to write instead, e.g. the best)."""
         from torchrl_pcm import __version__
 
         return {
@@ -320,15 +384,15 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
             "format_version": CHECKPOINT_VERSION,
             "package_version": __version__,
             "config": dataclasses.asdict(self.config),
-            "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()},
+            "state_dict": {k: v.detach().cpu() for k, v in (state_dict or self.state_dict()).items()},
             "env_id": self.env_id,
             "initial_observations": None if self.initial_observations is None
             else self.initial_observations.detach().cpu(),
         }
 
-    def check_finite(self, when: str = "") -> None:
+    def check_finite(self, when: str = "", state_dict: Mapping | None = None) -> None:
         """Raise ``FloatingPointError`` if a weight or statistic is NaN/inf (a diverged model)."""
-        bad = [k for k, v in self.state_dict().items() if v.is_floating_point()
+        bad = [k for k, v in (state_dict or self.state_dict()).items() if v.is_floating_point()
                and not bool(torch.isfinite(v).all()) and k not in ("obs_low", "obs_high")]
         if bad:
             raise FloatingPointError(
@@ -336,10 +400,11 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
                 f"{' ...' if len(bad) > 5 else ''}: a diverged model is never saved"
             )
 
-    def save(self, path: str | os.PathLike) -> Path:
-        """Write the model atomically (temporary file, then rename); refuses non-finite weights."""
-        self.check_finite()
-        return atomic_torch_save(self.checkpoint_dict(), path)
+    def save(self, path: str | os.PathLike, state_dict: Mapping | None = None) -> Path:
+        """Write the model (or ``state_dict``, weights of this architecture) atomically
+        (temporary file, then rename); refuses non-finite weights."""
+        self.check_finite(state_dict=state_dict)
+        return atomic_torch_save(self.checkpoint_dict(state_dict), path)
 
     @classmethod
     def from_checkpoint_dict(cls, payload: Mapping, source: str = "<dict>"):
@@ -350,16 +415,20 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
                 f"{source} is not a torchrl-pcm world-model checkpoint "
                 f"(format {payload.get('format')!r}, expected {CHECKPOINT_FORMAT!r})"
             )
-        if payload.get("format_version") != CHECKPOINT_VERSION:
+        version = payload.get("format_version")
+        if version not in (1, CHECKPOINT_VERSION):
             raise ValueError(
-                f"{source} has checkpoint format version {payload.get('format_version')!r} "
+                f"{source} has checkpoint format version {version!r} "
                 f"(written by torchrl-pcm {payload.get('package_version')}); this version reads "
-                f"format version {CHECKPOINT_VERSION}"
+                f"format versions 1 and {CHECKPOINT_VERSION}"
             )
         try:
             config = WorldModelConfig(**payload["config"])
             model = cls(config)
-            model.load_state_dict(payload["state_dict"])
+            state_dict = payload["state_dict"]
+            if version == 1:  # a single model: its weights gain the member dimension
+                state_dict = model.upgrade_state_dict(state_dict)
+            model.load_state_dict(state_dict)
             model.env_id = payload.get("env_id")
             model.initial_observations = payload.get("initial_observations")
         except (TypeError, KeyError, RuntimeError, ValueError) as err:

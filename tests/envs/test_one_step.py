@@ -41,9 +41,9 @@ def model_with_termination_head():
         head = model.dynamics.output_layer
         head.weight.mul_(0.1)
         head.bias.zero_()
-        head.bias[0] = -0.5  # normalised delta of the height (delta_std 0.1)
-        head.bias[OBS + 1:2 * (OBS + 1)] = -3.0  # log-variance: small sampling noise
-        head.bias[-1] = -1.5  # termination logit: p ~ 0.2, so Bernoulli draws end some rows
+        head.bias[:, 0] = -0.5  # normalised delta of the height (delta_std 0.1)
+        head.bias[:, OBS + 1:2 * (OBS + 1)] = -3.0  # log-variance: small sampling noise
+        head.bias[:, -1] = -1.5  # termination logit: p ~ 0.2, so Bernoulli draws end some rows
     return model.eval()
 
 

@@ -27,10 +27,10 @@ class Recorder:
         self.real, self.imagined_first = [], []
         advance, predict_step = model.advance, model.predict_step
 
-        def rec_advance(state, obs, action):
+        def rec_advance(state, obs, action, *args, **kwargs):
             if obs.dim() == 2:
                 self.real.append((obs.clone(), action.clone(), state))
-            return advance(state, obs, action)
+            return advance(state, obs, action, *args, **kwargs)
 
         def rec_predict_step(obs, action, state, *args, **kwargs):
             self.imagined_first.append((obs.clone(), None if state is None else state.clone()))

@@ -41,6 +41,10 @@ class TrainingConfig:
         log_every: updates between logged training losses (holdout scores are logged at every
             evaluation).
         progress: show a progress bar.
+        bootstrap: ensembles (``ensemble_size > 1``): each member trains on its own bootstrap
+            resample of the training episodes. Either way every member draws its own batches.
+        num_elites: ensembles: keep only the best ``num_elites`` members by holdout error at
+            the end (``None``: keep all).
 
     Examples:
         >>> TrainingConfig(max_updates=100, lr=3e-4).max_updates
@@ -66,6 +70,8 @@ class TrainingConfig:
     logger: str | Logger | None = "csv"
     log_every: int = 50
     progress: bool = True
+    bootstrap: bool = False
+    num_elites: int | None = None
 
     @classmethod
     def gpu(cls, **overrides) -> TrainingConfig:
@@ -79,5 +85,7 @@ class TrainingConfig:
         for name in ("batch_episodes", "chunk_len", "max_updates", "eval_every", "patience", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainingConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.num_elites is not None and (isinstance(self.num_elites, bool) or self.num_elites < 1):
+            raise ValueError(f"TrainingConfig.num_elites must be None or >= 1, got {self.num_elites!r}")
         if not 0.0 < self.holdout_fraction < 1.0:
             raise ValueError(f"holdout_fraction must be in (0, 1), got {self.holdout_fraction}")

@@ -37,6 +37,12 @@ class WorldModelTrainer:
     The holdout dynamics MSE (normalised units) drives early stopping, and the best weights are
     restored at the end.
 
+    An ensemble (``model.ensemble_size = K``) trains in one batched forward/backward: every
+    member draws its own batches (from its own bootstrap resample with ``config.bootstrap``),
+    has its own holdout error (:attr:`member_scores`) and keeps its own best weights; training
+    stops when no member improved for ``patience`` evaluations, and ``config.num_elites`` keeps
+    the best members.
+
     Args:
         model: the world model to train (its normalisation statistics should come from the data).
         dataset: a :class:`~torchrl_pcm.data.TrajectoryDataset`.
@@ -79,8 +85,18 @@ class WorldModelTrainer:
         self.train_lengths = self.train_data.get(MASK).sum(-1)
         self.data_fingerprint = data_fingerprint(dataset)
         self.generator = torch.Generator().manual_seed(config.seed)
+        K = model.ensemble_size
+        if config.num_elites is not None and config.num_elites > K:
+            raise ValueError(f"TrainingConfig.num_elites={config.num_elites} exceeds the model's "
+                             f"ensemble_size={K}")
+        n_train = len(self.train_lengths)
+        # the episodes each member samples from: all of them, or its own bootstrap resample
+        self.member_pools = (torch.randint(n_train, (K, n_train), generator=self.generator)
+                             if config.bootstrap and K > 1 else None)
         self.updates = 0
         self.best_score = math.inf
+        self.member_scores = torch.full((K,), math.inf, dtype=torch.float64)
+        self.elites: list[int] | None = None  # the members kept by num_elites, when it pruned
         self.best_state: dict | None = None
         self.bad_evals = 0
         self.history: list[dict] = []
@@ -134,6 +150,7 @@ class WorldModelTrainer:
         self.save_checkpoint()
         if self.best_state is not None:
             self.model.load_state_dict(self.best_state)
+        self._keep_elites()
         self.model.eval()
         self.train_time_s = time.perf_counter() - start
         return self.model
@@ -141,18 +158,25 @@ class WorldModelTrainer:
     def _next_chunk(self):
         c = self.config
         if self._batch is None:
-            self._batch_indices = torch.randint(
-                len(self.train_lengths), (c.batch_episodes,), generator=self.generator
-            ).to(self.train_lengths.device)
-            longest = int(self.train_lengths[self._batch_indices].max())
-            self._batch = self.train_data[self._batch_indices][:, :longest]
-            self._t0, self._state = 0, None
-        chunk = self._batch[:, self._t0:self._t0 + c.chunk_len]
+            K, n = self.model.ensemble_size, len(self.train_lengths)
+            shape = (c.batch_episodes,) if K == 1 else (K, c.batch_episodes)
+            idx = torch.randint(n, shape, generator=self.generator)
+            if self.member_pools is not None:
+                idx = self.member_pools.gather(1, idx)
+            self._set_batch(idx.to(self.train_lengths.device))
+        chunk = self._batch[..., self._t0:self._t0 + c.chunk_len]
         if self._state is not None:  # the loss reads the carried state at step 0 (a free view)
             chunk = chunk.clone(recurse=False)
             chunk.set("pcm", chunk.get("pcm").clone(recurse=False).update(
-                self._state.unsqueeze(1).expand(*chunk.shape)))
+                self._state.unsqueeze(-1).expand(*chunk.shape)))
         return chunk
+
+    def _set_batch(self, indices: torch.Tensor, t0: int = 0, state=None):
+        """Episodes ``indices`` (``[B]``, or ``[K, B]``: member k's in row k), cut to the longest."""
+        longest = int(self.train_lengths[indices].max())
+        self._batch_indices = indices
+        self._batch = self.train_data[indices][..., :longest]
+        self._t0, self._state = t0, state
 
     def _update(self) -> TensorDictBase:
         self.model.train()
@@ -176,47 +200,80 @@ class WorldModelTrainer:
         if self.model.policy_conditioned:
             self._state = losses.get("pcm")
         self._t0 += self.config.chunk_len
-        if self._t0 >= self._batch.shape[1]:
+        if self._t0 >= self._batch.shape[-1]:
             self._batch = None
         self.updates += 1
         return losses
 
     @torch.no_grad()
     def holdout_error(self, batch_size: int = 64) -> float:
-        """Masked dynamics MSE on the holdout episodes (normalised units), dropout off."""
+        """Masked dynamics MSE on the holdout episodes (normalised units), dropout off; for an
+        ensemble, the mean over members (:meth:`member_holdout_errors` has each)."""
+        return float(self.member_holdout_errors(batch_size).mean())
+
+    @torch.no_grad()
+    def member_holdout_errors(self, batch_size: int = 64) -> torch.Tensor:
+        """Each member's masked holdout dynamics MSE, float64 ``[K]`` (every member sees every
+        holdout episode)."""
         was_training = self.model.training
         self.model.eval()
-        err, count = 0.0, 0.0
+        K = self.model.ensemble_size
+        err, count = torch.zeros(K, dtype=torch.float64), 0.0
         for i in range(0, self.holdout_data.shape[0], batch_size):
             batch = self.holdout_data[i:i + batch_size]
-            out = self.loss(batch)
+            out = self.loss(batch if K == 1 else batch.expand(K, *batch.shape))
             n = float(batch.get(MASK).sum())
-            err += float(out["dynamics_mse"]) * n
+            err += out["member_dynamics_mse"].double().cpu() * n
             count += n
         self.model.train(was_training)
         return err / max(count, 1.0)
 
     def _evaluate(self) -> bool:
-        """Score the holdout; keep the best weights; return True when patience is exhausted."""
+        """Score the holdout; keep each member's best weights; True when patience is exhausted."""
         t = time.perf_counter()
-        score = self.holdout_error()
+        scores = self.member_holdout_errors()
+        score = float(scores.mean())
         self.time_in_eval += time.perf_counter() - t
         if not math.isfinite(score):
             raise FloatingPointError(
                 f"training diverged by update {self.updates}: the holdout error is {score}; "
                 "nothing non-finite was saved; lower the learning rate"
             )
-        self.history.append({"updates": self.updates, "holdout_mse": score})
+        entry = {"updates": self.updates, "holdout_mse": score}
+        if len(scores) > 1:
+            entry["member_holdout_mse"] = scores.tolist()
+        self.history.append(entry)
         self._log({"holdout/dynamics_mse": score})
-        if score < self.best_score:
-            self.best_score = score
-            self.best_state = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
+        improved = scores < self.member_scores
+        if bool(improved.any()):
+            self._keep_best(improved)
+            self.member_scores = torch.where(improved, scores, self.member_scores)
+            self.best_score = float(self.member_scores.mean())
             self.bad_evals = 0
             if self.out_dir is not None:
-                self.model.save(self.out_dir / "best.pt")
+                self.model.save(self.out_dir / "best.pt", state_dict=self.best_state)
         else:
             self.bad_evals += 1
         return self.bad_evals >= self.config.patience
+
+    def _keep_best(self, improved: torch.Tensor) -> None:
+        """Copy the current weights of the improved members into :attr:`best_state`."""
+        current = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
+        if self.best_state is None or bool(improved.all()):
+            self.best_state = current
+            return
+        rows = improved.nonzero().squeeze(1)
+        for name in self.model.member_parameter_names():
+            self.best_state[name][rows] = current[name][rows.to(current[name].device)]
+
+    def _keep_elites(self) -> None:
+        """Replace the model by its ``num_elites`` best members (by best holdout error)."""
+        m = self.config.num_elites
+        if m is None or m >= self.model.ensemble_size:
+            return
+        elites = sorted(torch.argsort(self.member_scores)[:m].tolist())
+        self.model = self.model.select_members(elites)
+        self.elites = elites
 
     # ------------------------------------------------------------------ logging
     def _open_logger(self):
@@ -262,6 +319,7 @@ class WorldModelTrainer:
                                "logger": self.config.logger if isinstance(self.config.logger, str) else None},
             "updates": self.updates,
             "best_score": self.best_score,
+            "member_scores": self.member_scores,
             "best_state": self.best_state,
             "bad_evals": self.bad_evals,
             "history": self.history,
@@ -305,19 +363,30 @@ class WorldModelTrainer:
         trainer.updates = payload["updates"]
         trainer.best_score = payload["best_score"]
         trainer.best_state = payload["best_state"]
+        if payload["model"].get("format_version") == 1:  # a single model's run, before ensembles
+            trainer.best_state = trainer.best_state and model.upgrade_state_dict(trainer.best_state)
+            _upgrade_optimizer_state(trainer.optimizer)
+        trainer.member_scores = payload.get("member_scores", torch.tensor([payload["best_score"]],
+                                                                          dtype=torch.float64))
         trainer.bad_evals = payload["bad_evals"]
         trainer.history = list(payload["history"])
         torch.set_rng_state(payload["torch_rng"])
         trainer.generator.set_state(payload["sampler_rng"])
         if payload["batch_indices"] is not None:
             idx = payload["batch_indices"]
-            longest = int(trainer.train_lengths[idx].max())
-            trainer._batch_indices = idx
-            trainer._batch = trainer.train_data[idx][:, :longest]
-            trainer._t0 = payload["t0"]
             enc = payload["encoder_state"]
-            trainer._state = None if enc is None else TensorDict(enc, batch_size=[len(idx)])
+            trainer._set_batch(idx, payload["t0"],
+                               None if enc is None else TensorDict(enc, batch_size=list(idx.shape)))
         return trainer
+
+
+def _upgrade_optimizer_state(optimizer: torch.optim.Optimizer) -> None:
+    """Give Adam's moments of a format-1 run the member dimension its parameters now have."""
+    for group in optimizer.param_groups:
+        for param in group["params"]:
+            for key, value in optimizer.state.get(param, {}).items():
+                if torch.is_tensor(value) and value.shape != param.shape and value.numel() == param.numel():
+                    optimizer.state[param][key] = value.reshape(param.shape)
 
 
 def as_dataset(data):
