@@ -205,11 +205,19 @@ def _load_or_measure_truth(c: BenchmarkConfig, out: Path, targets: dict, log) ->
 
 
 def _estimate_from_dict(d: dict) -> ValueEstimate:
-    """A ``ValueEstimate.to_dict()`` read back from strict JSON, where ``null`` is a non-finite number."""
+    """A ``ValueEstimate.to_dict()`` read back from strict JSON, where ``null`` is a non-finite number.
+
+    Files written before ensembles lack the ensemble fields (their defaults apply). Those fields
+    are ``null`` for a single model, so there ``null`` stays ``None``; once ``member_values`` is
+    present a ``null`` in them is a non-finite number again.
+    """
     def number(v):
         return math.nan if v is None else v
 
-    return ValueEstimate(**{k: [number(x) for x in v] if isinstance(v, list) else number(v)
+    ensemble = ("member_values", "disagreement", "epistemic_low", "epistemic_high", "total_low", "total_high")
+    single = d.get("member_values") is None
+    return ValueEstimate(**{k: None if v is None and single and k in ensemble
+                            else [number(x) for x in v] if isinstance(v, list) else number(v)
                             for k, v in d.items() if k != "mean_length"})
 
 

@@ -68,19 +68,44 @@ def write_json(path: str | os.PathLike, payload, indent: int | None = 2) -> Path
     return path
 
 
+def confidence_label(estimates) -> str:
+    """The interval level of ``estimates`` as a column label: ``"95%"``, or ``"CI"`` if they differ."""
+    levels = {round(float(e.confidence), 6) for e in estimates}
+    return f"{100 * levels.pop():g}%" if len(levels) == 1 else "CI"
+
+
+def interval(low: float | None, high: float | None, digits: int = 2) -> str:
+    """``"[low, high]"`` with ``digits`` decimals; ``"-"`` when there is none (``None``)."""
+    if low is None or high is None:
+        return "-"
+    return f"[{low:.{digits}f}, {high:.{digits}f}]"
+
+
 def value_table(results: Mapping[str, ValueEstimate]) -> str:
     """A markdown table of value estimates (value, stderr, interval, undiscounted, length).
+
+    When any estimate comes from an ensemble, the epistemic (model error) and total intervals
+    follow the rollout interval (``-`` for single-model rows).
 
     Examples:
         >>> est = ValueEstimate.from_returns("pi", [1.0, 3.0], [2.0, 4.0], [10, 10], gamma=0.99)
         >>> print(value_table({"pi": est}).splitlines()[2])
         | pi | 2.00 | 1.00 | [1.00, 3.00] | 3.00 | 10.0 |
+        >>> ens = ValueEstimate.from_returns("pi", [1.0, 3.0, 2.0, 4.0], [0.0] * 4, [10] * 4, gamma=0.99,
+        ...                                  members=[0, 0, 1, 1])
+        >>> print(value_table({"pi": ens}).splitlines()[0])
+        | policy | value | stderr | 95% interval | 95% epistemic | 95% total | undiscounted | mean length |
     """
-    lines = ["| policy | value | stderr | 95% interval | undiscounted | mean length |",
-             "|---|---|---|---|---|---|"]
+    level = confidence_label(results.values()) if results else "95%"
+    ensemble = any(r.member_values is not None for r in results.values())
+    extra = f" {level} epistemic | {level} total |" if ensemble else ""
+    lines = [f"| policy | value | stderr | {level} interval |{extra} undiscounted | mean length |",
+             "|---|---|---|---|" + ("---|---|" if ensemble else "") + "---|---|"]
     for name, r in results.items():
-        lines.append(f"| {name} | {r.value:.2f} | {r.stderr:.2f} | [{r.ci_low:.2f}, {r.ci_high:.2f}] "
-                     f"| {r.undiscounted:.2f} | {r.mean_length:.1f} |")
+        cells = f" {interval(r.epistemic_low, r.epistemic_high)} | {interval(r.total_low, r.total_high)} |" \
+            if ensemble else ""
+        lines.append(f"| {name} | {r.value:.2f} | {r.stderr:.2f} | {interval(r.ci_low, r.ci_high)} |{cells} "
+                     f"{r.undiscounted:.2f} | {r.mean_length:.1f} |")
     return "\n".join(lines)
 
 

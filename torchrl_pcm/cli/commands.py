@@ -246,7 +246,8 @@ def cmd_select(args) -> None:
         missing = sorted(set(policies) - set(true_values))
         if missing:
             raise ValueError(f"{args.true_values} has no true value for {missing}")
-    result = select(model, policies, true_values=true_values, **_ope_kwargs(args, model, env_id))
+    result = select(model, policies, true_values=true_values, rank_by=args.rank_by,
+                    **_ope_kwargs(args, model, env_id))
     print(result.table())
     print(f"selected: {result.best}")
     _write_json(args.json, result.to_dict())

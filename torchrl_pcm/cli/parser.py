@@ -191,6 +191,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_ope(p)
     p.add_argument("--true-values", default=None,
                    help="JSON from `true-value` to report regret@1, rank correlation and error")
+    p.add_argument("--rank-by", choices=("value", "lcb"), default="value",
+                   help="rank by the estimate, or by its lower confidence bound (pessimistic: the total "
+                        "interval's low end with an ensemble model, else the rollout CI's)")
 
     p = add("mpc", cmd_mpc, "Model predictive control (CEM) on a real env with learned models and the "
                             "true simulator; returns and regrets.")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -17,6 +18,9 @@ class ValueEstimate:
     simulator) and by :func:`torchrl_pcm.evaluate` (learned model), so the two line up field by
     field.
 
+    The member, epistemic and total fields need an ensemble (``ensemble_size > 1``): a single
+    model cannot measure its own error, so for it (and the real env) they are ``None``.
+
     Attributes:
         name: the policy's name.
         value: mean discounted return over the rollouts.
@@ -30,11 +34,29 @@ class ValueEstimate:
         lengths: per-rollout number of steps.
         gamma: the discount used.
         num_nonfinite: rollouts stopped by a non-finite model prediction (0 for the real env).
+        confidence: the level of every interval here (``ci_*``, ``epistemic_*``, ``total_*``).
+        member_values: an ensemble's mean discounted return per member (ascending member id).
+        disagreement: std (``ddof=1``) of ``member_values``.
+        epistemic_low, epistemic_high: prediction interval of the value another independently
+            trained member would give: ``mean(member_values) ± t * sd * sqrt(1 + 1/K)``, ``t``
+            Student's quantile with ``K - 1`` degrees of freedom. This is the model-error
+            interval the rollout interval lacks.
+        total_low, total_high: ``value ± t * sqrt(sd**2 * (1 + 1/K) + stderr**2)``: model error
+            plus rollout spread.
 
     Examples:
         >>> est = ValueEstimate.from_returns("pi", [1.0, 2.0, 3.0], [1.0, 2.0, 3.0], [5, 5, 5], gamma=0.99)
-        >>> round(est.value, 3), round(est.stderr, 3)
-        (2.0, 0.577)
+        >>> round(est.value, 3), round(est.stderr, 3), est.epistemic_low
+        (2.0, 0.577, None)
+
+        Two ensemble members, three rollouts each:
+
+        >>> est = ValueEstimate.from_returns("pi", [1.0, 2.0, 3.0, 3.0, 4.0, 5.0], [0.0] * 6, [5] * 6,
+        ...                                  gamma=0.99, members=[0, 0, 0, 1, 1, 1])
+        >>> est.member_values, round(est.disagreement, 3)
+        ([2.0, 4.0], 1.414)
+        >>> est.epistemic_low < est.value < est.epistemic_high, est.total_low < est.epistemic_low
+        (True, True)
     """
 
     name: str
@@ -48,6 +70,13 @@ class ValueEstimate:
     lengths: list[int]
     gamma: float
     num_nonfinite: int = 0
+    confidence: float = 0.95
+    member_values: list[float] | None = None
+    disagreement: float | None = None
+    epistemic_low: float | None = None
+    epistemic_high: float | None = None
+    total_low: float | None = None
+    total_high: float | None = None
 
     @property
     def mean_length(self) -> float:
@@ -65,11 +94,18 @@ class ValueEstimate:
         confidence: float = 0.95,
         n_resamples: int = 2000,
         seed: int = 0,
+        members: Sequence[int] | None = None,
     ) -> ValueEstimate:
-        """Summarise per-rollout returns: mean, standard error and a bootstrap interval."""
+        """Summarise per-rollout returns: mean, standard error and a bootstrap interval.
+
+        ``members`` (one int per rollout: the ensemble member that imagined it) adds the
+        ensemble fields; ``None`` or a single distinct member leaves them ``None``.
+        """
         r = np.asarray(returns, dtype=np.float64)
         if r.ndim != 1 or r.size == 0:
             raise ValueError(f"returns must be a non-empty 1-D sequence, got shape {r.shape}")
+        if not 0.0 < confidence < 1.0:
+            raise ValueError(f"confidence must be in (0, 1), got {confidence!r}")
         value = float(r.mean())
         stderr = float(r.std(ddof=1) / np.sqrt(r.size)) if r.size > 1 else 0.0
         if r.size > 1 and np.ptp(r) > 0:
@@ -80,13 +116,14 @@ class ValueEstimate:
             ci_low, ci_high = float(ci.low), float(ci.high)
         else:
             ci_low = ci_high = value
+        ensemble = _ensemble_fields(r, members, value, stderr, confidence)
         return cls(
             name=name, value=value, stderr=stderr, ci_low=ci_low, ci_high=ci_high,
             undiscounted=float(np.mean(undiscounted_returns)),
             returns=r.tolist(),
             undiscounted_returns=[float(x) for x in undiscounted_returns],
             lengths=[int(x) for x in lengths], gamma=float(gamma),
-            num_nonfinite=int(num_nonfinite),
+            num_nonfinite=int(num_nonfinite), confidence=float(confidence), **ensemble,
         )
 
     def to_dict(self) -> dict:
@@ -94,3 +131,28 @@ class ValueEstimate:
         out = dataclasses.asdict(self)
         out["mean_length"] = self.mean_length
         return out
+
+
+def _ensemble_fields(r: np.ndarray, members, value: float, stderr: float, confidence: float) -> dict:
+    """The member/epistemic/total fields of :meth:`ValueEstimate.from_returns` (empty without an ensemble)."""
+    if members is None:
+        return {}
+    m = np.asarray(members)
+    if m.shape != r.shape or (m.size and not np.issubdtype(m.dtype, np.integer)):
+        raise ValueError(f"members must hold one int per rollout ({r.size}), got {m.dtype} of shape {m.shape}")
+    ids = np.unique(m)
+    if ids.size < 2:  # one member: no spread between models to measure
+        return {}
+    k = ids.size
+    member_values = np.array([r[m == i].mean() for i in ids])
+    center, sd = float(member_values.mean()), float(member_values.std(ddof=1))
+    t = float(stats.t.ppf((1.0 + confidence) / 2.0, df=k - 1))
+    # sqrt(1 + 1/K): a new member's value varies by sd around the ensemble mean, which is itself
+    # uncertain by sd / sqrt(K)
+    half = t * sd * math.sqrt(1.0 + 1.0 / k)
+    total = t * math.sqrt(sd**2 * (1.0 + 1.0 / k) + stderr**2)
+    return {
+        "member_values": member_values.tolist(), "disagreement": sd,
+        "epistemic_low": center - half, "epistemic_high": center + half,
+        "total_low": value - total, "total_high": value + total,
+    }
