@@ -271,11 +271,12 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
         :meth:`members`)."""
         layout = self.members(obs.shape[:-1], member)
         cond = None if embedding is None else layout.pack(embedding, 1)
-        out = layout.unpack(self.dynamics(layout.pack(torch.cat([self.normalize_obs(obs), action], dim=-1), 1),
-                                          cond), 1)
+        out = self.dynamics(layout.pack(torch.cat([self.normalize_obs(obs), action], dim=-1), 1), cond)
         d = self.obs_dim + 1
-        logit = out[..., 2 * d:] if self.config.learned_termination else None
-        return DynamicsPrediction(out[..., :d], self.logvar_clamp(out[..., d:2 * d]), logit)
+        logit = layout.unpack(out[..., 2 * d:], 1) if self.config.learned_termination else None
+        # the log-variance bounds are per member: clamp in the members' layout
+        return DynamicsPrediction(layout.unpack(out[..., :d], 1),
+                                  layout.unpack(self.logvar_clamp(out[..., d:2 * d]), 1), logit)
 
     def decode(self, obs: torch.Tensor, embedding: torch.Tensor, member=None) -> TanhNormal:
         """The policy decoder ``p(a | s, z)`` as a TorchRL ``TanhNormal`` inside the action bounds."""

@@ -18,7 +18,9 @@ from ``"next"`` to the root, and the resettable part also in ``state_spec``, so 
 - ``"step_count"`` int64 ``[1]`` (TorchRL ``StepCounter`` semantics: steps since reset,
   truncation at ``max_steps``) and ``"is_init"`` bool ``[1]`` (``InitTracker`` semantics), so
   recurrent and time-feature policies need no transform;
-- ``("pcm", "nonfinite")`` bool ``[1]``: ``True`` on the step where the model predicted a NaN/inf.
+- ``("pcm", "nonfinite")`` bool ``[1]``: ``True`` on the step where the model predicted a NaN/inf;
+- ensembles: ``("pcm", "member")`` int64 ``[1]``: the member a row follows for its whole length
+  (a reset gives row ``i`` member ``i % K`` unless the tensordict says otherwise).
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ from torchrl.envs.model_based import ModelBasedEnvBase
 from torchrl_pcm.envs.driver import _as_size, lean_rollout
 from torchrl_pcm.envs.starts import as_initial_observations
 from torchrl_pcm.envs.step import ImaginedStep
-from torchrl_pcm.keys import EMBEDDING, HIDDEN, IS_INIT, OBSERVATION, STEP_COUNT
+from torchrl_pcm.keys import EMBEDDING, HIDDEN, IS_INIT, MEMBER, OBSERVATION, STEP_COUNT
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
 __all__ = ["PCMEnv"]
@@ -179,6 +181,8 @@ class PCMEnv(ModelBasedEnvBase):
             c = m.config
             encoder = {"hidden": Unbounded((c.encoder_layers, c.encoder_hidden_size), device=dev),
                        "embedding": Unbounded((c.embedding_size,), device=dev)}
+        if m.ensemble_size > 1:  # which member a row follows: chosen at reset, then constant
+            encoder["member"] = Categorical(m.ensemble_size, (1,), dtype=torch.int64, device=dev)
         b = tuple(self.batch_size)
 
         def batched(spec):
@@ -276,7 +280,8 @@ class PCMEnv(ModelBasedEnvBase):
         state = None
         if m.policy_conditioned and all(k in tensordict.keys(True) for k in (HIDDEN, EMBEDDING)):
             state = tensordict.get("pcm")
-        return self.step_module.reset_state(obs, state, tensordict.get(STEP_COUNT, None))
+        return self.step_module.reset_state(obs, state, tensordict.get(STEP_COUNT, None),
+                                            tensordict.get(MEMBER, None))
 
     # ------------------------------------------------------------------ lean path
     @torch.no_grad()

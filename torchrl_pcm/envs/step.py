@@ -25,6 +25,7 @@ from torchrl_pcm.keys import (
     EMBEDDING,
     HIDDEN,
     IS_INIT,
+    MEMBER,
     NONFINITE,
     OBSERVATION,
     STEP_COUNT,
@@ -47,7 +48,8 @@ class ImaginedStep(TensorDictModuleBase):
     ``max_steps``. It reads the state at the root and writes the next state at the root, as
     TorchRL's ``ModelBasedEnvBase._step`` expects: ``observation``, ``reward``, ``terminated``,
     ``truncated``, ``done``, ``step_count``, ``is_init`` (``False``) and ``pcm`` (``hidden``,
-    ``embedding``, ``nonfinite``).
+    ``embedding``, ``nonfinite``). With an ensemble model each row follows the member in its
+    ``("pcm", "member")`` entry for its whole length (set at reset).
 
     Args:
         model: a PCM or PAM world model.
@@ -101,6 +103,7 @@ class ImaginedStep(TensorDictModuleBase):
         self.mode, self._rule = self._resolve_termination(termination)
         self._bounds = None  # the observation clamp range, computed on first use
         state = [HIDDEN, EMBEDDING] if model.policy_conditioned else []
+        state += [MEMBER] if model.ensemble_size > 1 else []
         self.in_keys = [OBSERVATION, ACTION, STEP_COUNT, *state]
         self.out_keys = [OBSERVATION, "reward", "terminated", "truncated", "done", STEP_COUNT,
                          IS_INIT, NONFINITE, *state]
@@ -169,7 +172,13 @@ class ImaginedStep(TensorDictModuleBase):
         return out
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        state = None
+        state = member = None
+        if self.model.ensemble_size > 1:
+            member = tensordict.get(MEMBER, None)
+            if member is None:
+                raise KeyError(
+                    f"an ensemble step needs {MEMBER} (the member each row follows) in its input; "
+                    "reset the PCMEnv to create it")
         if self.model.policy_conditioned:
             try:
                 state = tensordict.get("pcm").select("hidden", "embedding")
@@ -181,7 +190,8 @@ class ImaginedStep(TensorDictModuleBase):
                     "torchrl_pcm.envs.EncoderStateTracker(model)"
                 ) from None
         action, nxt, next_state = self.transition(
-            tensordict.get(OBSERVATION), tensordict.get(ACTION), state, tensordict.get(STEP_COUNT, None))
+            tensordict.get(OBSERVATION), tensordict.get(ACTION), state, tensordict.get(STEP_COUNT, None),
+            member)
         # the executed action is the clamped one (the input is a copy the caller owns)
         tensordict.set(ACTION, action)
         pcm = {"nonfinite": nxt.pop("nonfinite")}
@@ -191,13 +201,14 @@ class ImaginedStep(TensorDictModuleBase):
         return tensordict
 
     def transition(self, obs: torch.Tensor, action: torch.Tensor, state: TensorDictBase | None,
-                   step_count: torch.Tensor | None):
+                   step_count: torch.Tensor | None, member: torch.Tensor | None = None):
         """The step's rules on tensors (what :meth:`forward` wraps; the planner calls it directly).
 
         Args:
             obs, action: ``[*B, obs_dim]``, ``[*B, act_dim]``.
             state: the encoder state (TensorDict with ``hidden``/``embedding``; ``None`` for PAM).
             step_count: int64 ``[*B, 1]`` steps since reset (``None``: 0).
+            member: ensembles: int64 ``[*B, 1]``, the member each row follows.
 
         Returns:
             ``(executed action, next, next_state)`` with ``next`` a dict of ``[*B, ...]`` tensors
@@ -207,7 +218,8 @@ class ImaginedStep(TensorDictModuleBase):
         m = self.model
         action = torch.clamp(action, m.action_low, m.action_high)
         next_obs, reward, next_state, term_prob = m.predict_step(
-            obs, action, state, sample=self.sample, generator=self.generator)
+            obs, action, state, sample=self.sample, generator=self.generator,
+            member=None if member is None else member[..., 0])
         # a row sum is non-finite iff some entry is NaN/inf (or it overflows): one cheap reduction
         check = next_obs.sum(-1, keepdim=True) + reward
         if next_state is not None:
@@ -232,19 +244,27 @@ class ImaginedStep(TensorDictModuleBase):
         return action, nxt, next_state
 
     def reset_state(self, observation: torch.Tensor, state: TensorDictBase | None = None,
-                    step_count: torch.Tensor | None = None) -> TensorDict:
+                    step_count: torch.Tensor | None = None, member: torch.Tensor | None = None) -> TensorDict:
         """The root entries of an episode start at ``observation`` ``[*B, obs_dim]``.
 
         ``state`` (the ``"pcm"`` encoder entries) and ``step_count`` default to a fresh start;
         pass them to continue a trajectory (e.g. MPC from the real trajectory's encoder state).
+        Ensembles: ``member`` (int ``[*B, 1]`` or ``[*B]``) says which member each row follows;
+        default: row ``i`` (in flat order) follows member ``i % K``.
         """
         batch = observation.shape[:-1]
         dev = observation.device
         false = torch.zeros((*batch, 1), dtype=torch.bool, device=dev)
         pcm = TensorDict({"nonfinite": false.clone()}, batch_size=batch, device=dev)
+        K = self.model.ensemble_size
+        if K > 1:
+            if member is None:
+                member = torch.arange(batch.numel(), device=dev) % K
+            member = torch.as_tensor(member, device=dev).long().reshape(*batch, 1)
+            pcm.set("member", member)
         if self.model.policy_conditioned:
-            pcm.update(self.model.initial_state(batch) if state is None
-                       else state.select("hidden", "embedding"))
+            pcm.update(self.model.initial_state(batch, None if member is None else member[..., 0])
+                       if state is None else state.select("hidden", "embedding"))
         if step_count is None:
             step_count = torch.zeros((*batch, 1), dtype=torch.int64, device=dev)
         return TensorDict({
@@ -263,21 +283,24 @@ class ImaginedStep(TensorDictModuleBase):
         """
         obs, steps = start.get(OBSERVATION), start.get(STEP_COUNT, None)
         state = start.get("pcm").select("hidden", "embedding") if self.model.policy_conditioned else None
+        member = start.get(MEMBER, None)
         alive = torch.ones(obs.shape[:-1], dtype=torch.bool, device=obs.device)
         total = torch.zeros(obs.shape[:-1], dtype=torch.float64, device=obs.device)
         for t in range(actions.shape[-2]):
-            _, nxt, state = self.transition(obs, actions[..., t, :], state, steps)
+            _, nxt, state = self.transition(obs, actions[..., t, :], state, steps, member)
             total = total + torch.where(alive, nxt["reward"][..., 0].double(), 0.0)
             alive = alive & ~nxt["done"][..., 0]
             obs, steps = nxt[OBSERVATION], nxt[STEP_COUNT]
         return total
 
     @torch.no_grad()
-    def observe(self, state: TensorDictBase | None, obs: torch.Tensor, action: torch.Tensor):
+    def observe(self, state: TensorDictBase | None, obs: torch.Tensor, action: torch.Tensor,
+                member: torch.Tensor | None = None):
         """Advance the encoder state with a *real* ``(s_t, a_t)`` (action clamped as in :meth:`forward`).
 
-        The bookkeeping of a real trajectory (MPC on the real system); ``None`` for PAM.
+        The bookkeeping of a real trajectory (MPC on the real system); ``None`` for PAM;
+        ``member`` as in the model's :meth:`~torchrl_pcm.PolicyConditionedWorldModel.advance`.
         """
         m = self.model
         action = torch.clamp(action, m.action_low, m.action_high)
-        return m.advance(state, obs, action)
+        return m.advance(state, obs, action, member)

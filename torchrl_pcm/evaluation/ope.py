@@ -20,7 +20,7 @@ from torchrl_pcm.envs.pcm_env import PCMEnv
 from torchrl_pcm.envs.starts import as_initial_observations
 from torchrl_pcm.evaluation.results import ValueEstimate
 from torchrl_pcm.evaluation.returns import discounted_return
-from torchrl_pcm.keys import DEFAULT_GAMMA, NONFINITE
+from torchrl_pcm.keys import DEFAULT_GAMMA, MEMBER, NONFINITE
 from torchrl_pcm.policies.perturbations import reset_policy_rng
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
@@ -125,6 +125,7 @@ def evaluate(
     batch_policies: bool = True,
     max_batch_size: int = 16384,
     compact: bool | None = None,
+    confidence: float = 0.95,
     horizon: int | None = None,
 ) -> dict[str, ValueEstimate]:
     """Estimate each policy's value by imagined rollouts in a world model.
@@ -134,6 +135,12 @@ def evaluate(
     is the mean discounted return ``sum_t gamma^t r_t`` over rollouts, counting rewards up to and
     including each rollout's first done. Rollouts of several policies share one batched model
     call per step (``batch_policies``), with at most ``max_batch_size`` rows per batch.
+
+    With an ensemble of ``K`` members every member rolls out ``num_rollouts`` times from the
+    same starts (``K * num_rollouts`` rows per policy, all in the same batched calls; a rollout
+    follows one member for its whole length). The estimate then carries each member's value
+    and an epistemic interval from their spread: how far another independently trained model
+    could land, which a single model's rollout interval cannot say.
 
     Args:
         model_or_env: a world model (a :class:`~torchrl_pcm.envs.PCMEnv` is built with
@@ -155,11 +162,14 @@ def evaluate(
         max_batch_size: maximum rows per batched rollout.
         compact: step only the rollouts still running (see :meth:`PCMEnv.lean_rollout
             <torchrl_pcm.envs.PCMEnv.lean_rollout>`; default: on unless predictions are sampled).
+        confidence: level of the rollout, epistemic and total intervals.
         horizon: deprecated name of ``max_steps``.
 
     Returns:
         ``{name: ValueEstimate}`` in the order of ``policies`` (value, stderr, bootstrap CI,
-        per-rollout returns and lengths, number of rollouts stopped by a non-finite prediction).
+        per-rollout returns and lengths, number of rollouts stopped by a non-finite prediction;
+        for ensembles also ``member_values``, ``disagreement`` and the epistemic and total
+        intervals).
 
     Examples:
         >>> from tensordict.nn import TensorDictModule
@@ -212,10 +222,14 @@ def evaluate(
             "no starting observations: pass initial_observations= (tensor [E, obs_dim] or a "
             "TrajectoryDataset) to evaluate, or a PCMEnv built with initial_observations"
         )
-    starts = starting_observations(pool, num_rollouts, seed)
+    K = base.model.ensemble_size
+    # every member rolls out from the same starts (member-major rows), so members differ only by model
+    starts = starting_observations(pool, num_rollouts, seed).repeat(K, 1)
+    members = torch.arange(K, device=base.device).repeat_interleave(num_rollouts)
+    rows = K * num_rollouts
     names = [str(k) for k in policies]
     # a TransformedEnv runs TorchRL's own rollout (its transforms apply), one policy at a time
-    chunks = _chunks(names, num_rollouts, max_batch_size, batch_policies and not transformed)
+    chunks = _chunks(names, rows, max_batch_size, batch_policies and not transformed)
     returns: dict[str, tuple] = {}
     bar = tqdm(total=len(chunks) * max_steps, disable=not progress, desc="evaluate", unit="step")
     explore = (set_exploration_type(exploration_type) if exploration_type is not None
@@ -230,9 +244,11 @@ def evaluate(
                 reset_policy_rng(policies[name])
             torch.manual_seed(seed)
             for chunk in chunks:
-                start = env.reset(TensorDict({"observation": starts.repeat(len(chunk), 1)},
-                                             [len(chunk) * num_rollouts], device=base.device),
-                                  set_state=True)
+                given = TensorDict({"observation": starts.repeat(len(chunk), 1)}, [len(chunk) * rows],
+                                   device=base.device)
+                if K > 1:
+                    given.set(MEMBER, members.repeat(len(chunk)).unsqueeze(-1))
+                start = env.reset(given, set_state=True)
                 done_steps = [0]
 
                 def tick(t, _d=done_steps):
@@ -250,7 +266,7 @@ def evaluate(
                 bar.update(max_steps - done_steps[0])
                 disc, undisc, lengths, bad = rollout_returns(traj, gamma)
                 for i, name in enumerate(chunk):
-                    s = slice(i * num_rollouts, (i + 1) * num_rollouts)
+                    s = slice(i * rows, (i + 1) * rows)
                     returns[name] = (disc[s], undisc[s], lengths[s], bad[s])
     finally:
         bar.close()
@@ -259,6 +275,7 @@ def evaluate(
         disc, undisc, lengths, bad = returns[name]
         out[name] = ValueEstimate.from_returns(
             name, disc.cpu().tolist(), undisc.cpu().tolist(), lengths.cpu().tolist(), gamma,
-            num_nonfinite=int(bad.sum()), seed=seed,
+            num_nonfinite=int(bad.sum()), seed=seed, confidence=confidence,
+            members=members.cpu().tolist() if K > 1 else None,
         )
     return out

@@ -76,11 +76,16 @@ class WorldModelDynamics(PlanningDynamics):
     its encoder then consumes its own imagined ``(s, a)``; ``observe`` advances the real state
     with :meth:`ImaginedStep.observe <torchrl_pcm.envs.ImaginedStep.observe>`.
 
+    An ensemble of ``M`` members tracks the real trajectory with every member's encoder
+    (history ``[B, M]``), scores each candidate with every member in the same batched call and
+    plans on the members' mean return minus ``pessimism`` times their standard deviation.
+
     Args:
         model: a world model, or a ready :class:`~torchrl_pcm.envs.PCMEnv` (its termination and
             sampling apply; its ``max_steps`` is ignored: a plan has its own horizon).
         env_id, termination, sample, seed: passed to the ``PCMEnv`` built around a model
             (``sample=True`` draws predictions: use with ``CEMController(num_particles > 1)``).
+        pessimism: ensembles: the score is ``mean - pessimism * std`` over members (0: the mean).
 
     Examples:
         >>> from torchrl_pcm.world_model import PolicyConditionedWorldModel, WorldModelConfig
@@ -99,6 +104,7 @@ class WorldModelDynamics(PlanningDynamics):
         termination: str | Callable = "auto",
         sample: bool = False,
         seed: int = 0,
+        pessimism: float = 0.0,
     ):
         from torchrl_pcm.envs.pcm_env import PCMEnv
 
@@ -113,15 +119,31 @@ class WorldModelDynamics(PlanningDynamics):
         self.action_low = m.action_low.detach().clone()
         self.action_high = m.action_high.detach().clone()
         self.stochastic = self.env.sample
+        self.pessimism = float(pessimism)
+        self.members = m.ensemble_size
+
+    def _member_rows(self, batch_size: int):
+        """Ensembles: member indices ``[B, M]`` (row ``b`` once per member); ``None`` for one model."""
+        if self.members == 1:
+            return None
+        return torch.arange(self.members, device=self.env.device).expand(batch_size, self.members)
+
+    def _per_member(self, x: torch.Tensor) -> torch.Tensor:
+        return x if self.members == 1 else x.unsqueeze(1).expand(x.shape[0], self.members, *x.shape[1:])
 
     def reset_history(self, batch_size: int):
-        return self.model.initial_state((batch_size,))
+        members = self._member_rows(batch_size)
+        shape = (batch_size,) if members is None else tuple(members.shape)
+        return self.model.initial_state(shape, members)
 
     def observe(self, history, obs, action, next_obs=None):
-        return self.env.step_module.observe(history, obs, action)
+        return self.env.step_module.observe(history, self._per_member(obs), self._per_member(action),
+                                            self._member_rows(obs.shape[0]))
 
     def initial(self, obs, history):
-        return self.env.step_module.reset_state(obs.to(self.env.device, torch.float32), history)
+        members = self._member_rows(obs.shape[0])
+        return self.env.step_module.reset_state(self._per_member(obs.to(self.env.device, torch.float32)),
+                                                history, member=members)
 
     def _start(self, plan_state, actions: torch.Tensor):
         B = plan_state.shape[0]
@@ -130,15 +152,28 @@ class WorldModelDynamics(PlanningDynamics):
                 f"WorldModelDynamics: actions must be [B={B}, K, H, act_dim={self.act_dim}], "
                 f"got {tuple(actions.shape)}"
             )
-        return plan_state.unsqueeze(1).expand(B, actions.shape[1])
+        return plan_state.unsqueeze(1).expand(B, actions.shape[1], *plan_state.shape[1:])
+
+    def _actions(self, actions: torch.Tensor) -> torch.Tensor:
+        """Candidates ``[B, K, H, A]``, ensembles: ``[B, K, M, H, A]`` (every member scores each)."""
+        if self.members == 1:
+            return actions
+        B, K = actions.shape[:2]
+        return actions.unsqueeze(2).expand(B, K, self.members, *actions.shape[2:])
 
     def imagine(self, plan_state, actions: torch.Tensor):
-        """The imagined trajectories ``[B, K, H]`` of candidate actions ``[B, K, H, act_dim]``."""
-        return self.env.lean_rollout(actions=actions, tensordict=self._start(plan_state, actions),
+        """The imagined trajectories ``[B, K, H]`` (ensembles: ``[B, K, M, H]``) of candidate
+        actions ``[B, K, H, act_dim]``."""
+        return self.env.lean_rollout(actions=self._actions(actions),
+                                     tensordict=self._start(plan_state, actions),
                                      break_when_all_done=False)
 
     def rollout(self, plan_state, actions):
-        return self.env.step_module.plan_returns(self._start(plan_state, actions), actions).float()
+        returns = self.env.step_module.plan_returns(self._start(plan_state, actions), self._actions(actions))
+        if self.members > 1:
+            spread = returns.std(-1) if self.pessimism else 0.0
+            returns = returns.mean(-1) - self.pessimism * spread
+        return returns.float()
 
 
 class MujocoDynamics(PlanningDynamics):

@@ -1,0 +1,219 @@
+"""Ensembles: K members in batched weights behave exactly like K separate models.
+
+The reference for every comparison is ``model.select_members([k])``: a single model whose layers
+run PyTorch's own kernels (``F.linear``, ``torch.gru``), so the batched GRU and layers are checked
+against an independent implementation.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+
+from torchrl_pcm.envs import PCMEnv
+from torchrl_pcm.evaluation import evaluate
+from torchrl_pcm.objectives import PCMLoss, total_loss
+from torchrl_pcm.planning import WorldModelDynamics
+from torchrl_pcm.world_model import PolicyConditionedWorldModel, WorldModelConfig
+
+OBS, ACT, K = 5, 2, 3
+ATOL = 2e-5
+
+
+def ensemble(policy_conditioned=True, learned_termination=True, dropout=0.0, k=K):
+    torch.manual_seed(0)
+    cfg = WorldModelConfig(OBS, ACT, policy_conditioned=policy_conditioned, hidden_size=16, num_layers=3,
+                           encoder_hidden_size=8, encoder_layers=2, embedding_size=4,
+                           decoder_hidden_size=16, decoder_layers=2, dropout=dropout,
+                           learned_termination=learned_termination, ensemble_size=k)
+    model = PolicyConditionedWorldModel(cfg)
+    model.set_normalization(dict(
+        obs_mean=torch.zeros(OBS), obs_std=torch.ones(OBS), delta_mean=torch.zeros(OBS),
+        delta_std=torch.full((OBS,), 0.1), reward_mean=torch.zeros(1), reward_std=torch.ones(1),
+        obs_min=torch.full((OBS,), -3.0), obs_max=torch.full((OBS,), 3.0)))
+    return model.eval()
+
+
+def chunk(batch, k=None, T=6, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    lead = (batch,) if k is None else (k, batch)
+    return TensorDict({
+        "observation": torch.randn(*lead, T, OBS, generator=g),
+        "action": torch.rand(*lead, T, ACT, generator=g) * 2 - 1,
+        ("next", "observation"): torch.randn(*lead, T, OBS, generator=g),
+        ("next", "reward"): torch.randn(*lead, T, 1, generator=g),
+        ("next", "terminated"): torch.rand(*lead, T, 1, generator=g) < 0.2,
+        ("pcm", "mask"): torch.arange(T).expand(*lead, T) < torch.randint(2, T + 1, (*lead, 1), generator=g),
+    }, batch_size=[*lead, T])
+
+
+@pytest.mark.parametrize("policy_conditioned", [True, False])
+def test_members_equal_separate_models_in_training_and_in_steps(policy_conditioned):
+    model = ensemble(policy_conditioned)
+    singles = [model.select_members([k]) for k in range(K)]
+    data = chunk(4, K)
+    obs, act = data["observation"], data["action"]
+    # sequence mode (training): member k reads slice k
+    emb, last = model.sequence(obs, act)
+    pred = model.predict(obs, act, emb)
+    for k, single in enumerate(singles):
+        emb_k, last_k = single.sequence(obs[k], act[k])
+        pred_k = single.predict(obs[k], act[k], emb_k)
+        for a, b in zip(pred, pred_k):
+            torch.testing.assert_close(a[k], b, rtol=0, atol=ATOL)
+        if policy_conditioned:
+            torch.testing.assert_close(emb[k], emb_k, rtol=0, atol=ATOL)
+            torch.testing.assert_close(last["hidden"][k], last_k["hidden"], rtol=0, atol=ATOL)
+    # step mode with rows assigned to members in any order (imagined rollouts)
+    member = torch.tensor([2, 0, 2, 1, 1, 2, 0])
+    o, a = torch.randn(7, OBS), torch.rand(7, ACT)
+    state = model.initial_state((7,), member)
+    for _ in range(3):
+        nxt, rew, new_state, term = model.predict_step(o, a, state, member=member)
+        for k, single in enumerate(singles):
+            rows = member == k
+            s_k = None if state is None else state[rows]
+            nxt_k, rew_k, new_k, term_k = single.predict_step(o[rows], a[rows], s_k)
+            torch.testing.assert_close(nxt[rows], nxt_k, rtol=0, atol=ATOL)
+            torch.testing.assert_close(rew[rows], rew_k, rtol=0, atol=ATOL)
+            torch.testing.assert_close(term[rows], term_k, rtol=0, atol=ATOL)
+            if policy_conditioned:
+                torch.testing.assert_close(new_state[rows]["hidden"], new_k["hidden"], rtol=0, atol=ATOL)
+        o, state = nxt, new_state
+
+
+def test_loss_and_gradients_of_each_member_are_those_of_the_separate_model():
+    model = ensemble().train()  # dropout 0: deterministic
+    singles = [model.select_members([k]).train() for k in range(K)]
+    data = chunk(3, K)
+    losses = PCMLoss(model)(data)
+    total_loss(losses).backward()
+    for k, single in enumerate(singles):
+        out = PCMLoss(single)(data[k])
+        total_loss(out).backward()
+        torch.testing.assert_close(losses["member_dynamics_mse"][k], out["dynamics_mse"], rtol=0, atol=ATOL)
+        for name, p in single.named_parameters():
+            torch.testing.assert_close(dict(model.named_parameters())[name].grad[k], p.grad[0],
+                                       rtol=1e-4, atol=1e-5, msg=name)
+
+
+def test_members_differ_and_the_loss_refuses_unbatched_chunks():
+    model = ensemble()
+    pred = model.predict(torch.zeros(K, 4, OBS), torch.zeros(K, 4, ACT), model.initial_state((K, 4))["embedding"])
+    assert not torch.allclose(pred.loc[0], pred.loc[1]) and not torch.allclose(pred.loc[1], pred.loc[2])
+    with pytest.raises(ValueError, match=r"\[3, B, T, obs_dim\]"):
+        PCMLoss(model)(chunk(4))
+    with pytest.raises(ValueError, match="first batch dimension is the member"):
+        model.predict(torch.zeros(4, OBS), torch.zeros(4, ACT), None)
+    with pytest.raises(ValueError, match=r"member indices must lie in \[0, 3\)"):
+        model.predict_step(torch.zeros(2, OBS), torch.zeros(2, ACT), model.initial_state((2,), torch.tensor([0, 1])),
+                           member=torch.tensor([0, 3]))
+
+
+def test_env_rows_follow_their_member_and_env_rollout_equals_the_lean_driver():
+    model = ensemble()
+    env = PCMEnv(model, torch.randn(4, OBS) * 0.3, termination="model", max_steps=8)
+    start = env.reset(batch_size=6)
+    assert start["pcm", "member"].squeeze(-1).tolist() == [0, 1, 2, 0, 1, 2]
+    actions = torch.rand(6, 8, ACT) * 2 - 1
+    lean = env.lean_rollout(actions=actions, tensordict=start.clone(), break_when_all_done=False)
+    policy = TensorDictModule(lambda c: actions[torch.arange(6), c.squeeze(-1).clamp_max(7)],
+                              ["step_count"], ["action"])
+    via_env = env.rollout(8, policy, tensordict=start.clone(), auto_reset=False, break_when_any_done=False)
+    alive = ~((via_env["next", "done"].squeeze(-1).long().cumsum(-1) - via_env["next", "done"].squeeze(-1).long()) > 0)
+    torch.testing.assert_close(lean["next", "observation"][alive], via_env["next", "observation"][alive])
+    # row 4 follows member 1: the same as member 1 alone
+    single = PCMEnv(model.select_members([1]), termination="model", max_steps=8)
+    alone = single.lean_rollout(actions=actions[4:5], tensordict=single.reset(
+        start[4:5].select("observation"), set_state=True), break_when_all_done=False)
+    torch.testing.assert_close(alone["next", "observation"], lean["next", "observation"][4:5], rtol=0, atol=ATOL)
+
+
+def test_evaluate_reports_member_values_that_equal_each_member_alone():
+    model = ensemble(learned_termination=False)
+    policy = TensorDictModule(torch.nn.Linear(OBS, ACT), ["observation"], ["action"])
+    starts = torch.randn(5, OBS) * 0.3
+    kwargs = dict(num_rollouts=4, max_steps=15, initial_observations=starts, progress=False, seed=2)
+    est = evaluate(model, {"lin": policy}, **kwargs)["lin"]
+    alone = [evaluate(model.select_members([k]), {"lin": policy}, **kwargs)["lin"].value for k in range(K)]
+    assert len(est.returns) == K * 4
+    torch.testing.assert_close(torch.tensor(est.member_values), torch.tensor(alone), rtol=1e-5, atol=1e-4)
+    assert est.value == pytest.approx(sum(alone) / K, rel=1e-5, abs=1e-4)
+    assert est.epistemic_low < est.value < est.epistemic_high
+    assert est.total_low <= est.epistemic_low and est.total_high >= est.epistemic_high
+    single = evaluate(model.select_members([0]), {"lin": policy}, **kwargs)["lin"]
+    assert single.member_values is None and single.epistemic_low is None
+
+
+def test_planner_scores_candidates_on_the_members_mean_or_pessimistically():
+    model = ensemble()
+    dyn = WorldModelDynamics(model)
+    obs, act = torch.randn(2, OBS) * 0.3, torch.rand(2, ACT)
+    history = dyn.observe(dyn.reset_history(2), obs, act)
+    state = dyn.initial(obs, history)
+    actions = torch.rand(2, 5, 4, ACT) * 2 - 1
+    per_member = []
+    for k in range(K):
+        d = WorldModelDynamics(model.select_members([k]))
+        per_member.append(d.rollout(d.initial(obs, d.observe(d.reset_history(2), obs, act)), actions))
+    per_member = torch.stack(per_member, -1)
+    torch.testing.assert_close(dyn.rollout(state, actions), per_member.mean(-1), rtol=1e-5, atol=1e-4)
+    cautious = WorldModelDynamics(model, pessimism=1.0)
+    torch.testing.assert_close(cautious.rollout(state, actions), per_member.mean(-1) - per_member.std(-1),
+                               rtol=1e-5, atol=1e-4)
+
+
+def test_save_load_round_trip_and_format_1_files_still_load(tmp_path):
+    model = ensemble()
+    loaded = PolicyConditionedWorldModel.load(model.save(tmp_path / "ens.pt")).eval()
+    assert loaded.ensemble_size == K
+    x, a = torch.randn(K, 3, OBS), torch.rand(K, 3, ACT)
+    emb = model.initial_state((K, 3))["embedding"]
+    torch.testing.assert_close(loaded.predict(x, a, emb).loc, model.predict(x, a, emb).loc, rtol=0, atol=0)
+
+
+def test_format_1_fixtures_give_the_predictions_they_were_saved_with():
+    from pathlib import Path
+
+    here = Path(__file__).parent / "fixtures"
+    expected = torch.load(here / "world_model_v1_expected.pt")
+    for name in ("pcm", "pam"):
+        model = PolicyConditionedWorldModel.load(here / f"world_model_v1_{name}.pt").eval()
+        assert model.ensemble_size == 1 and model.env_id == "Hopper-v5"
+        e = expected[name]
+        state, steps = model.initial_state((5,)), []
+        with torch.no_grad():
+            for t in range(7):
+                nxt, rew, state, term = model.predict_step(e["obs"][:, t], e["action"][:, t], state)
+                steps.append(torch.cat([nxt, rew] + ([term] if term is not None else []), -1))
+        torch.testing.assert_close(torch.stack(steps, 1), e["steps"], rtol=0, atol=0)
+
+
+def test_training_keeps_per_member_best_weights_and_elites(tmp_path):
+    from torchrl_pcm.data import TrajectoryDataset, collect
+    from torchrl_pcm.policies import RandomPolicy
+    from torchrl_pcm.training import TrainingConfig, WorldModelTrainer, build_model
+
+    data = TrajectoryDataset(collect("Hopper-v5", {"r": RandomPolicy(3, -1.0, 1.0, seed=0)},
+                                     num_episodes=10, max_steps=40, progress=False))
+    model = build_model(data, hidden_size=16, encoder_hidden_size=8, embedding_size=4,
+                        decoder_hidden_size=16, ensemble_size=3)
+    config = TrainingConfig(max_updates=12, eval_every=4, batch_episodes=3, chunk_len=20, logger=None,
+                            progress=False, bootstrap=True, num_elites=2)
+    trainer = WorldModelTrainer(model, data, config, out_dir=tmp_path)
+    assert not torch.equal(trainer.member_pools[0], trainer.member_pools[1])
+    best = trainer.fit()
+    scores = trainer.member_scores
+    assert best.ensemble_size == 2 and trainer.elites == sorted(torch.argsort(scores)[:2].tolist())
+    assert len(trainer.history[-1]["member_holdout_mse"]) == 3
+    # every member's holdout error, recomputed on the saved best weights of all members
+    full = PolicyConditionedWorldModel.load(tmp_path / "best.pt")
+    check = WorldModelTrainer(full, data, config)
+    torch.testing.assert_close(check.member_holdout_errors(), scores, rtol=1e-5, atol=1e-6)
+    resumed = WorldModelTrainer.resume(tmp_path / "last.pt", data, max_updates=16)
+    assert resumed.updates == 12
+    assert resumed._batch_indices is None or resumed._batch_indices.shape[0] == 3  # [K, B] batches
+    resumed.fit()
+    assert resumed.updates == 16
