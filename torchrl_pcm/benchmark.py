@@ -43,7 +43,7 @@ from torchrl_pcm.evaluation.results import ValueEstimate
 from torchrl_pcm.evaluation.returns import discounted_return
 from torchrl_pcm.evaluation.true_value import true_value
 from torchrl_pcm.keys import DEFAULT_GAMMA
-from torchrl_pcm.metrics import summarize
+from torchrl_pcm.metrics import absolute_error, summarize
 from torchrl_pcm.reporting import write_json
 
 __all__ = ["BenchmarkConfig", "behaviour_values", "run_benchmark"]
@@ -73,6 +73,11 @@ class BenchmarkConfig:
             most 200) and early stopping (``None``: none, the whole budget is used).
         training_logs: keep each model's checkpoints and CSV log in ``out_dir/seedS/pcm/`` etc.
         model: WorldModelConfig overrides for both models (``{}``: the paper's sizes).
+        ensemble_size, bootstrap: PCM and PAM as ensembles of this many members (each member
+            on its own bootstrap resample of episodes with ``bootstrap``); the report then adds
+            each method's interval coverage, the members' own errors and how their errors
+            correlate.
+        confidence: level of the reported intervals (coverage is measured at this level).
         num_rollouts, eval_max_steps, gamma: OPE settings (``evaluate(num_rollouts=,
             max_steps=eval_max_steps)``); ``eval_max_steps=None`` uses ``max_steps``. The true
             values are measured over the same number of steps (:attr:`eval_steps`). The old
@@ -108,6 +113,9 @@ class BenchmarkConfig:
     patience: int | None = None
     training_logs: bool = False
     model: dict = dataclasses.field(default_factory=lambda: dict(CPU_MODEL))
+    ensemble_size: int = 1
+    bootstrap: bool = False
+    confidence: float = 0.9
     num_rollouts: int = 10
     eval_max_steps: int | None = None
     gamma: float = DEFAULT_GAMMA
@@ -225,8 +233,9 @@ def _train(c: BenchmarkConfig, dataset: TrajectoryDataset, kind: str, seed: int,
     from torchrl_pcm.training import TrainingConfig, WorldModelTrainer, build_model
 
     torch.manual_seed(seed)
-    model = build_model(dataset, policy_conditioned=kind == "PCM", **c.model)
+    model = build_model(dataset, policy_conditioned=kind == "PCM", **{"ensemble_size": c.ensemble_size, **c.model})
     config = TrainingConfig(
+        bootstrap=c.bootstrap,
         max_updates=c.max_updates, max_time_s=c.max_time_s, seed=seed, batch_episodes=c.batch_episodes,
         lr=c.lr, action_weight=c.action_weight if kind == "PCM" else 0.0,
         eval_every=c.eval_every or max(1, min(200, c.max_updates // 4)), patience=c.patience or 10**6,
@@ -244,7 +253,8 @@ def _estimate(c: BenchmarkConfig, model, targets: dict, seed: int, dataset) -> d
     from torchrl_pcm.evaluation import evaluate
 
     return evaluate(model, targets, num_rollouts=c.num_rollouts, max_steps=c.eval_steps, gamma=c.gamma,
-                    seed=seed, initial_observations=dataset, env_id=c.env_id, progress=c.progress)
+                    seed=seed, initial_observations=dataset, env_id=c.env_id, progress=c.progress,
+                    confidence=c.confidence)
 
 
 def _fqe(c: BenchmarkConfig, dataset, targets: dict, seed: int) -> dict[str, ValueEstimate]:
@@ -276,7 +286,44 @@ def _summary(c: BenchmarkConfig, metrics: dict, estimates: dict, true_v: list[fl
             }
         mean_est = [float(np.mean([estimates[kind][s][n].value for s in c.seeds])) for n in names]
         summary[kind]["seed_mean_estimates"] = summarize(true_v, mean_est, seed=0)
+        if kind != "FQE":
+            summary[kind]["calibration"] = calibration(true_v, [[estimates[kind][s][n] for n in names]
+                                                                for s in c.seeds])
     return summary
+
+
+def calibration(true_values: list[float], estimates_by_seed: list[list[ValueEstimate]]) -> dict:
+    """How honest the intervals are, over seeds: coverage (fraction of targets whose true value
+    lies inside the total interval, or the rollout interval of a single model), the interval's
+    mean width in units of the true values' spread, and for ensembles the members' own
+    normalised absolute error and the mean pairwise correlation of members' errors over targets.
+
+    Examples:
+        >>> est = [ValueEstimate.from_returns(n, [v, v, v + 2, v + 2], [0.0] * 4, [1] * 4, 0.9,
+        ...        members=[0, 0, 1, 1], confidence=0.9) for n, v in (("a", 0.0), ("b", 5.0), ("c", 9.0))]
+        >>> cal = calibration([0.5, 5.0, 30.0], [est])  # 30 lies outside c's [-1.5, 21.5]
+        >>> round(cal["coverage"], 3), round(cal["width"], 3), round(cal["member_absolute_error"], 3)
+        (0.667, 0.782, 0.249)
+    """
+    true = np.asarray(true_values, dtype=np.float64)
+    spread = float(np.ptp(true)) or 1.0
+    cover, width, member_err, corr = [], [], [], []
+    for ests in estimates_by_seed:
+        ensemble = ests[0].member_values is not None
+        low = np.array([e.total_low if ensemble else e.ci_low for e in ests])
+        high = np.array([e.total_high if ensemble else e.ci_high for e in ests])
+        cover.append(float(np.mean((low <= true) & (true <= high))))
+        width.append(float(np.mean(high - low)) / spread)
+        if ensemble:
+            members = np.array([e.member_values for e in ests])  # [targets, K]
+            member_err.append(float(np.mean([absolute_error(true, m) for m in members.T])))
+            errors = members - true[:, None]
+            c = np.corrcoef(errors.T)
+            corr.append(float(np.nanmean(c[np.triu_indices_from(c, 1)])))
+    out = {"coverage": float(np.mean(cover)), "coverage_per_seed": cover, "width": float(np.mean(width))}
+    if member_err:
+        out.update(member_absolute_error=float(np.mean(member_err)), member_error_correlation=float(np.mean(corr)))
+    return out
 
 
 # ---------------------------------------------------------------------------- the job

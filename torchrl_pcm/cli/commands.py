@@ -172,6 +172,7 @@ def cmd_train(args) -> None:
         max_updates=args.max_updates, seed=args.seed, lr=args.lr, batch_episodes=args.batch_episodes,
         chunk_len=args.chunk_len, max_time_s=args.max_time, eval_every=args.eval_every,
         patience=args.patience, action_weight=args.action_weight, checkpoint_every=args.checkpoint_every,
+        num_elites=args.num_elites, bootstrap=args.bootstrap or None,
     ).items() if v is not None}
     if args.resume:
         trainer = WorldModelTrainer.resume(args.resume, dataset, out_dir=run_dir, logger=logger,
@@ -179,7 +180,8 @@ def cmd_train(args) -> None:
     else:
         config = TrainingConfig(logger=logger, progress=not args.quiet, **overrides)
         torch.manual_seed(config.seed)
-        model_overrides = {k: v for k, v in dict(embedding_size=args.embedding_size).items() if v is not None}
+        model_overrides = {k: v for k, v in dict(embedding_size=args.embedding_size,
+                                                 ensemble_size=args.ensemble_size).items() if v is not None}
         model = build_model(dataset, policy_conditioned=not args.pam, **model_overrides)
         trainer = WorldModelTrainer(model, dataset, config, out_dir=run_dir)
     try:
@@ -195,6 +197,10 @@ def cmd_train(args) -> None:
     except OSError as err:
         raise _naming(err, args.out) from err
     kind = "PCM" if model.policy_conditioned else "PAM"
+    if trainer.member_scores.numel() > 1:
+        scores = ", ".join(f"{x:.5f}" for x in trainer.member_scores.tolist())
+        kept = "" if trainer.elites is None else f"; kept the elites {trainer.elites}"
+        kind = f"{kind} ensemble of {trainer.member_scores.numel()} (member holdout MSE {scores}{kept})"
     print(f"{kind} trained for {trainer.updates} updates, best holdout dynamics MSE "
           f"{trainer.best_score:.5f}; saved to {args.out} (checkpoints and logs in {run_dir})")
 
@@ -295,7 +301,7 @@ def cmd_benchmark(args) -> None:
         true_value_episodes=args.true_value_episodes, seeds=args.seeds, methods=args.methods,
         max_updates=args.max_updates, max_time_s=args.max_time_s, action_weight=args.action_weight,
         num_rollouts=args.num_rollouts, eval_max_steps=args.eval_max_steps, gamma=args.gamma,
-        fqe_steps=args.fqe_steps,
+        fqe_steps=args.fqe_steps, ensemble_size=args.ensemble_size, bootstrap=args.bootstrap,
         out_dir=args.out, reuse_dir=args.reuse,
     )
     # None: not given (0 and 0.0 are values, e.g. --action-weight 0)

@@ -128,6 +128,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="steps per imagined rollout and per true-value episode (default: --max-steps)")
     p.add_argument("--gamma", type=_discount, default=None, help=f"discount (default {DEFAULT_GAMMA})")
     p.add_argument("--fqe-steps", type=_positive_int, default=None, help="FQE gradient steps per target")
+    p.add_argument("--ensemble-size", type=_positive_int, default=None,
+                   help="PCM and PAM as ensembles of this many members (adds interval coverage to the report)")
+    p.add_argument("--bootstrap", action="store_true", default=None,
+                   help="ensembles: each member trains on its own bootstrap resample of episodes")
     p.add_argument("--out", default=None, help="output directory")
     p.add_argument("--reuse", default=None, metavar="DIR", help="reuse the dataset and true values of this run")
 
@@ -163,6 +167,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--patience", type=int, default=None, help="holdout checks without gain before stopping (default 8)")
     p.add_argument("--action-weight", type=float, default=None, help="lambda of the action loss (default 0.01)")
     p.add_argument("--embedding-size", type=int, default=None, help="size of z (default 128)")
+    p.add_argument("--ensemble-size", type=_positive_int, default=1,
+                   help="train an ensemble of this many members in one batched model (default 1)")
+    p.add_argument("--bootstrap", action="store_true",
+                   help="ensembles: each member trains on its own bootstrap resample of episodes")
+    p.add_argument("--num-elites", type=_positive_int, default=None,
+                   help="ensembles: keep the best N members by holdout error (default: all)")
     p.add_argument("--logger", choices=["csv", "wandb", "tensorboard", "none"], default="csv",
                    help="metrics logger; wandb runs offline unless WANDB_MODE says otherwise")
     p.add_argument("--run-dir", default=None, help="checkpoints and logs (default: OUT without suffix)")
