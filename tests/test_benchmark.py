@@ -11,6 +11,7 @@ import pytest
 
 from torchrl_pcm import benchmark, cli
 from torchrl_pcm.benchmark import PRESETS, BenchmarkConfig, preset, resolve_spec, run_benchmark
+from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
 TINY_MODEL = {"hidden_size": 16, "num_layers": 2, "encoder_hidden_size": 8, "encoder_layers": 1,
               "embedding_size": 4, "decoder_hidden_size": 16, "decoder_layers": 2}
@@ -163,3 +164,25 @@ def test_tiny_run_writes_table_json_and_plot(tmp_path):
     assert saved["config"]["num_rollouts"] == c.num_rollouts and saved["config"]["seeds"] == [0]
     for name in ("truth.json", "data_settings.json"):
         _strict_json(out / name)
+
+
+def test_tiny_ensemble_run_reports_coverage_against_the_true_values(tmp_path):
+    c = preset("hopper-builtin", episodes_per_policy=1, max_steps=15, true_value_episodes=2,
+               seeds=(0, 1), methods=("PCM", "PAM"), max_updates=2, batch_episodes=2,
+               model=TINY_MODEL, num_rollouts=2, out_dir=str(tmp_path / "run"), ensemble_size=3,
+               bootstrap=True)
+    res = run_benchmark(c)
+    truth = [res["true_values"][n]["value"] for n in res["true_values"]]
+    for kind in ("PCM", "PAM"):
+        cal = res["summary"][kind]["calibration"]
+        per_seed = []
+        for seed in (0, 1):
+            details = [res["estimate_details"][kind][seed][n] for n in res["true_values"]]
+            assert all(len(d["member_values"]) == 3 and len(d["returns"]) == 3 * 2 for d in details)
+            inside = [d["total_low"] <= v <= d["total_high"] for d, v in zip(details, truth)]
+            per_seed.append(sum(inside) / len(inside))
+        assert cal["coverage_per_seed"] == pytest.approx(per_seed)
+        assert 0.0 <= cal["member_absolute_error"] and -1.0 <= cal["member_error_correlation"] <= 1.0
+    assert (tmp_path / "run" / "intervals.png").is_file()
+    assert "total interval" in (tmp_path / "run" / "table.md").read_text()
+    assert PolicyConditionedWorldModel.load(tmp_path / "run" / "seed0" / "pcm.pt").ensemble_size == 3

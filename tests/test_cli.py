@@ -154,3 +154,21 @@ def test_mpc_runs_a_few_real_steps_with_tiny_settings(model_file, tmp_path):
                  "--iterations", "2", "--no-regret", "--no-true", "--json", str(out), "--quiet"]) == 0
     payload = json.loads(out.read_text())
     assert "PCM" in json.dumps(payload)
+
+
+def test_an_ensemble_trained_from_the_cli_reports_epistemic_intervals(dataset_dir, tmp_path, capsys):
+    model = tmp_path / "ens.pt"
+    assert main(["train", "--data", str(dataset_dir), "--out", str(model), *TINY_TRAIN,
+                 "--ensemble-size", "3", "--bootstrap", "--num-elites", "2"]) == 0
+    assert "ensemble of 3" in capsys.readouterr().out
+    assert PolicyConditionedWorldModel.load(model).ensemble_size == 2  # the elites
+    out = tmp_path / "ope.json"
+    assert main(["evaluate", "--model", str(model), "--policy", "builtin:hopper_ars_040", "--policy", "zero",
+                 "--num-rollouts", "3", "--max-steps", "20", "--json", str(out), "--quiet"]) == 0
+    for entry in json.loads(out.read_text()).values():
+        assert len(entry["member_values"]) == 2 and len(entry["returns"]) == 2 * 3
+        assert entry["epistemic_low"] <= entry["value"] <= entry["epistemic_high"]
+        assert entry["total_low"] <= entry["epistemic_low"] and entry["disagreement"] >= 0
+    assert main(["select", "--model", str(model), "--policy", "builtin:hopper_ars_040", "--policy", "zero",
+                 "--num-rollouts", "3", "--max-steps", "20", "--rank-by", "lcb", "--quiet"]) == 0
+    assert "disagreement" in capsys.readouterr().out

@@ -310,8 +310,7 @@ def calibration(true_values: list[float], estimates_by_seed: list[list[ValueEsti
     cover, width, member_err, corr = [], [], [], []
     for ests in estimates_by_seed:
         ensemble = ests[0].member_values is not None
-        low = np.array([e.total_low if ensemble else e.ci_low for e in ests])
-        high = np.array([e.total_high if ensemble else e.ci_high for e in ests])
+        low, high = np.array([e.interval() for e in ests]).T
         cover.append(float(np.mean((low <= true) & (true <= high))))
         width.append(float(np.mean(high - low)) / spread)
         if ensemble:
@@ -410,6 +409,12 @@ def run_benchmark(c: BenchmarkConfig, log: Callable[[str], None] | None = None) 
                        for n in names} for k in c.methods}
         title = f"{c.env_id}: held-out targets (mean over {len(c.seeds)} seeds)"
     plot = plot_estimates({n: truth[n].value for n in names}, plotted, out / "estimates.png", title=title)
+    if c.ensemble_size > 1:  # each estimate with its total interval (model error + rollouts)
+        s = c.seeds[0]
+        plot_estimates({n: truth[n].value for n in names}, {k: estimates[k][s] for k in c.methods if k != "FQE"},
+                       out / "intervals.png",
+                       title=f"{c.env_id}: {100 * c.confidence:g}% total intervals, ensembles of "
+                             f"{c.ensemble_size} (seed {s})")
     timings["total_wall_s"] = time.perf_counter() - t_all
     timings["total_cpu_s"] = time.process_time() - cpu_all
     results = {

@@ -164,6 +164,16 @@ def benchmark_table(results: Mapping) -> str:
         s = results["summary"][m]
         cells = [f"{s[k]['mean']:.3f} ± {s[k]['seed_std']:.3f} [{s[k]['bootstrap_std']:.3f}]" for k in metrics]
         lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    calibrated = [m for m in methods if "member_absolute_error" in results["summary"][m].get("calibration", {})]
+    if calibrated:
+        level = f"{100 * results['config'].get('confidence', 0.9):g}%"
+        lines += ["", f"| method | coverage of the {level} total interval | mean width / value range | "
+                      "members' own abs. error | members' error correlation |", "|---|---|---|---|---|"]
+        for m in calibrated:
+            cal = results["summary"][m]["calibration"]
+            lines.append(f"| {m} | {cal['coverage']:.2f} ({', '.join(f'{x:.2f}' for x in cal['coverage_per_seed'])}) "
+                         f"| {cal['width']:.2f} | {cal['member_absolute_error']:.3f} | "
+                         f"{cal['member_error_correlation']:.2f} |")
     return "\n".join(lines)
 
 
@@ -209,8 +219,9 @@ def estimates_figure(true_values: Mapping[str, float],
             if not (math.isfinite(x) and math.isfinite(r.value)):
                 continue
             finite.append(r.value)
-            low = r.value - r.ci_low if math.isfinite(r.ci_low) else 0.0
-            high = r.ci_high - r.value if math.isfinite(r.ci_high) else 0.0
+            ci_low, ci_high = r.interval()  # an ensemble's total interval, else the rollout CI
+            low = r.value - ci_low if math.isfinite(ci_low) else 0.0
+            high = ci_high - r.value if math.isfinite(ci_high) else 0.0
             ax.errorbar([x], [r.value], yerr=[[max(low, 0.0)], [max(high, 0.0)]],
                         fmt=_MARKERS[j % len(_MARKERS)], color=colors[j], capsize=3, zorder=3)
             # first choice: odd models label to the left, so coinciding points keep both labels

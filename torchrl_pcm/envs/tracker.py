@@ -52,6 +52,11 @@ class EncoderStateTracker(Transform):
                 f"got {type(model).__name__}" + ("" if not isinstance(model, PolicyConditionedWorldModel)
                                                  else " with policy_conditioned=False (PAM has no encoder state)")
             )
+        if model.ensemble_size > 1:  # TorchRL's planners score a candidate once, not per member
+            raise ValueError(
+                f"EncoderStateTracker tracks one model, got an ensemble of {model.ensemble_size}: plan "
+                "with torchrl_pcm.CEMController (it scores every candidate with every member), or "
+                "track one member, model.select_members([k])")
         super().__init__(in_keys=[OBSERVATION, ACTION], out_keys=[HIDDEN, EMBEDDING])
         self.step_module = ImaginedStep(model.eval(), termination="none")
 

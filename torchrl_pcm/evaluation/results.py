@@ -126,6 +126,13 @@ class ValueEstimate:
             num_nonfinite=int(num_nonfinite), confidence=float(confidence), **ensemble,
         )
 
+    def interval(self) -> tuple[float, float]:
+        """The interval to trust: the total interval (model error and rollout spread) for an
+        ensemble, else the rollout interval ``(ci_low, ci_high)``, which ignores model error."""
+        if self.total_low is None:
+            return self.ci_low, self.ci_high
+        return self.total_low, self.total_high
+
     def to_dict(self) -> dict:
         """A JSON-ready dict with every field plus ``mean_length``."""
         out = dataclasses.asdict(self)

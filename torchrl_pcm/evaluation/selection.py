@@ -125,7 +125,7 @@ def _finite_or(value: float, default: float = -math.inf) -> float:
 def lower_bound(estimate: ValueEstimate) -> float:
     """The pessimistic score of ``rank_by="lcb"``: ``total_low`` (model error and rollout
     spread) when the estimate has an ensemble, else the rollout interval's ``ci_low``."""
-    return estimate.ci_low if estimate.total_low is None else estimate.total_low
+    return estimate.interval()[0]
 
 
 def _true_values(true_values: Mapping, names: Sequence[str]) -> dict[str, float]:
