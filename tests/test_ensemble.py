@@ -217,3 +217,36 @@ def test_training_keeps_per_member_best_weights_and_elites(tmp_path):
     assert resumed._batch_indices is None or resumed._batch_indices.shape[0] == 3  # [K, B] batches
     resumed.fit()
     assert resumed.updates == 16
+
+
+@pytest.mark.parametrize("policy_conditioned", [True, False])
+def test_step_member_sampling_mixes_members_and_keeps_every_encoder_on_the_trajectory(policy_conditioned):
+    model = ensemble(policy_conditioned, learned_termination=False)
+    env = PCMEnv(model, torch.randn(4, OBS) * 0.3, termination="none", max_steps=6, member_sampling="step", seed=5)
+    start = env.reset(batch_size=8)
+    assert ("pcm", "member") not in start.keys(True)
+    actions = torch.rand(8, 6, ACT) * 2 - 1
+    traj = env.lean_rollout(actions=actions, tensordict=start, keep_hidden=True)
+    if policy_conditioned:
+        assert traj["pcm", "hidden"].shape == (8, 6, K, 2, 8)
+    # replay: at each step the row's next observation is one member's prediction from (s, a), and
+    # every member's encoder state is that member's own encoder run over the row's trajectory
+    singles = [model.select_members([k]) for k in range(K)]
+    states = [s.initial_state((8,)) for s in singles]
+    used = set()
+    for t in range(6):
+        obs, act = traj["observation"][:, t], traj["action"][:, t]
+        preds = torch.stack([s.predict_step(obs, act, st)[0] for s, st in zip(singles, states)])  # [K, 8, OBS]
+        err = (preds - traj["next", "observation"][:, t]).abs().amax(-1)  # [K, 8]
+        assert bool((err.min(0).values < ATOL).all())
+        used |= set(err.argmin(0).tolist())
+        if policy_conditioned:
+            for k in range(K):
+                torch.testing.assert_close(traj["pcm", "hidden"][:, t, k], states[k]["hidden"], rtol=0, atol=ATOL)
+        states = [s.advance(st, obs, act) for s, st in zip(singles, states)]
+    assert used == set(range(K))  # 48 draws use every member
+    est = evaluate(env, {"lin": TensorDictModule(torch.nn.Linear(OBS, ACT), ["observation"], ["action"])},
+                   num_rollouts=4, max_steps=6, progress=False)["lin"]
+    assert len(est.returns) == 4 and est.member_values is None
+    with pytest.raises(ValueError, match="member_sampling='trajectory'"):
+        WorldModelDynamics(env)

@@ -82,6 +82,9 @@ class PCMEnv(ModelBasedEnvBase):
         sample: sample next observation/reward from the predicted Gaussian instead of its mean.
         seed: seeds the generators of initial-state sampling and of prediction noise.
         obs_margin: the clamp margin, as a fraction of the dataset's observation range.
+        member_sampling: ensembles: ``"trajectory"`` (default: a row follows one member, chosen at
+            reset, for its whole length) or ``"step"`` (a random member each step; every member's
+            encoder state is carried, ``("pcm", "hidden")`` ``[K, layers, H]``).
         device: defaults to the model's device.
         batch_size: keep the default ``()`` (any batch, planners); a fixed ``[N]`` is only needed
             for TorchRL transforms that build tensors from specs without expanding them to the
@@ -113,6 +116,7 @@ class PCMEnv(ModelBasedEnvBase):
         sample: bool = False,
         seed: int = 0,
         obs_margin: float = 0.1,
+        member_sampling: str = "trajectory",
         device=None,
         batch_size=(),
         run_type_checks: bool = False,
@@ -130,7 +134,8 @@ class PCMEnv(ModelBasedEnvBase):
         self._init_generator = torch.Generator(device=device)
         self._noise_generator = torch.Generator(device=device)
         step = ImaginedStep(model, termination, env_id=env_id, max_steps=max_steps, sample=sample,
-                            obs_margin=obs_margin, generator=self._noise_generator)
+                            obs_margin=obs_margin, generator=self._noise_generator,
+                            member_sampling=member_sampling)
         super().__init__(
             step, device=device, batch_size=_as_size(batch_size), run_type_checks=run_type_checks
         )
@@ -179,9 +184,11 @@ class PCMEnv(ModelBasedEnvBase):
         encoder = {}
         if m.policy_conditioned:
             c = m.config
-            encoder = {"hidden": Unbounded((c.encoder_layers, c.encoder_hidden_size), device=dev),
-                       "embedding": Unbounded((c.embedding_size,), device=dev)}
-        if m.ensemble_size > 1:  # which member a row follows: chosen at reset, then constant
+            # "step" member sampling carries every member's encoder state
+            every = (m.ensemble_size,) if self.step_module.member_sampling == "step" else ()
+            encoder = {"hidden": Unbounded((*every, c.encoder_layers, c.encoder_hidden_size), device=dev),
+                       "embedding": Unbounded((*every, c.embedding_size), device=dev)}
+        if self.step_module.tracks_member:  # which member a row follows: chosen at reset, then constant
             encoder["member"] = Categorical(m.ensemble_size, (1,), dtype=torch.int64, device=dev)
         b = tuple(self.batch_size)
 

@@ -32,9 +32,10 @@ from torchrl_pcm.keys import (
 )
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
-__all__ = ["ImaginedStep", "TERMINATION_MODES"]
+__all__ = ["ImaginedStep", "MEMBER_SAMPLING", "TERMINATION_MODES"]
 
 TERMINATION_MODES = ("auto", "rule", "model", "none")
+MEMBER_SAMPLING = ("trajectory", "step")
 
 
 class ImaginedStep(TensorDictModuleBase):
@@ -49,7 +50,9 @@ class ImaginedStep(TensorDictModuleBase):
     TorchRL's ``ModelBasedEnvBase._step`` expects: ``observation``, ``reward``, ``terminated``,
     ``truncated``, ``done``, ``step_count``, ``is_init`` (``False``) and ``pcm`` (``hidden``,
     ``embedding``, ``nonfinite``). With an ensemble model each row follows the member in its
-    ``("pcm", "member")`` entry for its whole length (set at reset).
+    ``("pcm", "member")`` entry for its whole length (set at reset), or, with
+    ``member_sampling="step"``, a random member each step: then every member predicts every row
+    and every member's encoder follows the row (state ``[*B, K, ...]``; K times the compute).
 
     Args:
         model: a PCM or PAM world model.
@@ -62,7 +65,8 @@ class ImaginedStep(TensorDictModuleBase):
         max_steps: truncate after this many steps since reset (``None``: never).
         sample: draw predictions (and learned terminations) instead of using the mean.
         obs_margin: the clamp margin, a fraction of the data's observation range.
-        generator: the ``torch.Generator`` of the sampling noise.
+        generator: the ``torch.Generator`` of the sampling noise (and of ``"step"`` member draws).
+        member_sampling: ensembles: ``"trajectory"`` (a row keeps its member) or ``"step"``.
 
     Examples:
         >>> from torchrl_pcm.world_model import WorldModelConfig
@@ -86,8 +90,11 @@ class ImaginedStep(TensorDictModuleBase):
         sample: bool = False,
         obs_margin: float = 0.1,
         generator: torch.Generator | None = None,
+        member_sampling: str = "trajectory",
     ):
         super().__init__()
+        if member_sampling not in MEMBER_SAMPLING:
+            raise ValueError(f"member_sampling must be one of {MEMBER_SAMPLING}, got {member_sampling!r}")
         if not isinstance(model, PolicyConditionedWorldModel):
             raise TypeError(f"model must be a PolicyConditionedWorldModel, got {type(model).__name__}")
         if max_steps is not None and (isinstance(max_steps, bool) or int(max_steps) < 1):
@@ -100,13 +107,20 @@ class ImaginedStep(TensorDictModuleBase):
         self.sample = bool(sample)
         self.obs_margin = float(obs_margin)
         self.generator = generator
+        # one member: both ways are the same model
+        self.member_sampling = member_sampling if model.ensemble_size > 1 else "trajectory"
         self.mode, self._rule = self._resolve_termination(termination)
         self._bounds = None  # the observation clamp range, computed on first use
         state = [HIDDEN, EMBEDDING] if model.policy_conditioned else []
-        state += [MEMBER] if model.ensemble_size > 1 else []
+        state += [MEMBER] if self.tracks_member else []
         self.in_keys = [OBSERVATION, ACTION, STEP_COUNT, *state]
         self.out_keys = [OBSERVATION, "reward", "terminated", "truncated", "done", STEP_COUNT,
                          IS_INIT, NONFINITE, *state]
+
+    @property
+    def tracks_member(self) -> bool:
+        """Whether rows carry ``("pcm", "member")``: ensembles whose rows keep their member."""
+        return self.model.ensemble_size > 1 and self.member_sampling == "trajectory"
 
     def _resolve_termination(self, termination):
         if callable(termination):
@@ -173,7 +187,7 @@ class ImaginedStep(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         state = member = None
-        if self.model.ensemble_size > 1:
+        if self.tracks_member:
             member = tensordict.get(MEMBER, None)
             if member is None:
                 raise KeyError(
@@ -217,13 +231,16 @@ class ImaginedStep(TensorDictModuleBase):
         """
         m = self.model
         action = torch.clamp(action, m.action_low, m.action_high)
-        next_obs, reward, next_state, term_prob = m.predict_step(
-            obs, action, state, sample=self.sample, generator=self.generator,
-            member=None if member is None else member[..., 0])
+        if self.member_sampling == "step":
+            next_obs, reward, next_state, term_prob = self._random_member_step(obs, action, state)
+        else:
+            next_obs, reward, next_state, term_prob = m.predict_step(
+                obs, action, state, sample=self.sample, generator=self.generator,
+                member=None if member is None else member[..., 0])
         # a row sum is non-finite iff some entry is NaN/inf (or it overflows): one cheap reduction
         check = next_obs.sum(-1, keepdim=True) + reward
         if next_state is not None:
-            check = check + next_state.get("embedding").sum(-1, keepdim=True)
+            check = check + next_state.get("embedding").flatten(obs.ndim - 1).sum(-1, keepdim=True)
         finite = torch.isfinite(check)
         if not bool(finite.all()):  # rare: keep the last finite values, never propagate NaN/inf
             next_obs = torch.where(finite, next_obs, obs)
@@ -243,6 +260,26 @@ class ImaginedStep(TensorDictModuleBase):
                "nonfinite": ~finite}
         return action, nxt, next_state
 
+    def _random_member_step(self, obs, action, state):
+        """Every member predicts every row (one batched call, members first); each row keeps a
+        random member's prediction, and every member's encoder consumes the row's ``(s, a)``."""
+        m, K = self.model, self.model.ensemble_size
+        batch, d = obs.shape[:-1], obs.ndim - 1
+
+        def every(x):
+            return x.unsqueeze(0).expand(K, *x.shape)
+
+        states = None if state is None else state.apply(lambda t: t.movedim(d, 0), batch_size=[K, *batch])
+        nxt, reward, new_states, term = m.predict_step(every(obs), every(action), states, sample=self.sample,
+                                                       generator=self.generator)
+        pick = torch.randint(K, (1, *batch, 1), generator=self.generator, device=obs.device)
+
+        def chosen(x):
+            return x.gather(0, pick.expand(1, *x.shape[1:]))[0]
+
+        next_state = None if new_states is None else new_states.apply(lambda t: t.movedim(0, d), batch_size=batch)
+        return chosen(nxt), chosen(reward), next_state, None if term is None else chosen(term)
+
     def reset_state(self, observation: torch.Tensor, state: TensorDictBase | None = None,
                     step_count: torch.Tensor | None = None, member: torch.Tensor | None = None) -> TensorDict:
         """The root entries of an episode start at ``observation`` ``[*B, obs_dim]``.
@@ -257,12 +294,17 @@ class ImaginedStep(TensorDictModuleBase):
         false = torch.zeros((*batch, 1), dtype=torch.bool, device=dev)
         pcm = TensorDict({"nonfinite": false.clone()}, batch_size=batch, device=dev)
         K = self.model.ensemble_size
-        if K > 1:
+        if self.member_sampling == "step":  # every member's encoder state, members after the batch
+            if self.model.policy_conditioned:
+                pcm.update(self.model.initial_state((K, *batch)).apply(
+                    lambda t: t.movedim(0, len(batch)), batch_size=batch) if state is None
+                    else state.select("hidden", "embedding"))
+        elif K > 1:
             if member is None:
                 member = torch.arange(batch.numel(), device=dev) % K
             member = torch.as_tensor(member, device=dev).long().reshape(*batch, 1)
             pcm.set("member", member)
-        if self.model.policy_conditioned:
+        if self.model.policy_conditioned and self.member_sampling == "trajectory":
             pcm.update(self.model.initial_state(batch, None if member is None else member[..., 0])
                        if state is None else state.select("hidden", "embedding"))
         if step_count is None:

@@ -126,6 +126,7 @@ def evaluate(
     max_batch_size: int = 16384,
     compact: bool | None = None,
     confidence: float = 0.95,
+    member_sampling: str = "trajectory",
     horizon: int | None = None,
 ) -> dict[str, ValueEstimate]:
     """Estimate each policy's value by imagined rollouts in a world model.
@@ -163,6 +164,9 @@ def evaluate(
         compact: step only the rollouts still running (see :meth:`PCMEnv.lean_rollout
             <torchrl_pcm.envs.PCMEnv.lean_rollout>`; default: on unless predictions are sampled).
         confidence: level of the rollout, epistemic and total intervals.
+        member_sampling: ensembles, passed to ``PCMEnv`` when a model is given: ``"step"``
+            draws a random member each step (every rollout mixes members, so there are no
+            member values and the rollout interval then includes the members' disagreement).
         horizon: deprecated name of ``max_steps``.
 
     Returns:
@@ -209,7 +213,8 @@ def evaluate(
         env.set_seed(seed)
     elif isinstance(model_or_env, PolicyConditionedWorldModel):
         env = base = PCMEnv(model_or_env, initial_observations, env_id=env_id,
-                            termination=termination, max_steps=max_steps, sample=sample, seed=seed)
+                            termination=termination, max_steps=max_steps, sample=sample, seed=seed,
+                            member_sampling=member_sampling)
     else:
         raise TypeError(
             "model_or_env must be a PolicyConditionedWorldModel, a PCMEnv or a TransformedEnv "
@@ -222,7 +227,7 @@ def evaluate(
             "no starting observations: pass initial_observations= (tensor [E, obs_dim] or a "
             "TrajectoryDataset) to evaluate, or a PCMEnv built with initial_observations"
         )
-    K = base.model.ensemble_size
+    K = base.model.ensemble_size if base.step_module.tracks_member else 1
     # every member rolls out from the same starts (member-major rows), so members differ only by model
     starts = starting_observations(pool, num_rollouts, seed).repeat(K, 1)
     members = torch.arange(K, device=base.device).repeat_interleave(num_rollouts)

@@ -121,6 +121,9 @@ class WorldModelDynamics(PlanningDynamics):
         self.stochastic = self.env.sample
         self.pessimism = float(pessimism)
         self.members = m.ensemble_size
+        if self.members > 1 and not self.env.step_module.tracks_member:
+            raise ValueError("planning with an ensemble scores every candidate with every member: use a "
+                             "PCMEnv with member_sampling='trajectory' (the default)")
 
     def _member_rows(self, batch_size: int):
         """Ensembles: member indices ``[B, M]`` (row ``b`` once per member); ``None`` for one model."""
