@@ -12,7 +12,7 @@ from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, ReplayBuffer, TensorDictReplayBuffer
 
 from tests.data.helpers import d4rl_layout, minari_layout, transitions
-from torchrl_pcm.data import DatasetInfo, TrajectoryDataset
+from torchrl_pcm.data import DatasetInfo, TrajectoryDataset, collect
 
 LENGTHS = [4, 7, 2, 5, 3]
 
@@ -61,8 +61,9 @@ def test_stats_match_independent_computation(ds, td):
     delta = (td["next", "observation"] - td["observation"]).double()
     torch.testing.assert_close(s.delta_mean, delta.mean(0).float())
     torch.testing.assert_close(s.reward_std, td["next", "reward"].double().std(0, unbiased=False).float())
-    torch.testing.assert_close(s.obs_min, td["observation"].min(0).values)
-    torch.testing.assert_close(s.obs_max, td["observation"].max(0).values)
+    seen = torch.cat([td["observation"], td["next", "observation"]])  # every state in the data
+    torch.testing.assert_close(s.obs_min, seen.min(0).values)
+    torch.testing.assert_close(s.obs_max, seen.max(0).values)
     # constant feature: std floored at eps, not zero
     td2 = td.clone()
     td2["observation"][:, 0] = 1.0
@@ -302,3 +303,21 @@ def test_missing_env_id_warns_once_with_consequence_and_fix(td):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         TrajectoryDataset(td, info=DatasetInfo(env_id="Synthetic-v0"))
+
+
+def test_terminal_states_lie_inside_the_clamp_range_so_the_rule_can_fire():
+    # a random Hopper falls within a few dozen steps; the fallen states exist only as next observations
+    from torchrl_pcm.envs import ImaginedStep, termination_fn
+    from torchrl_pcm.policies import RandomPolicy
+    from torchrl_pcm.training import build_model
+
+    data = TrajectoryDataset(collect("Hopper-v5", {"r": RandomPolicy(3, -1.0, 1.0, seed=0)},
+                                     num_episodes=4, max_steps=200, progress=False))
+    terminal = data.data["next", "observation"][data.data["next", "terminated"].squeeze(-1)]
+    assert terminal.shape[0] == 4
+    step = ImaginedStep(build_model(data, policy_conditioned=False, hidden_size=8), env_id="Hopper-v5",
+                        obs_margin=0.0)
+    low, high = step.observation_bounds()
+    clamped = torch.clamp(terminal, low, high)
+    torch.testing.assert_close(clamped, terminal)
+    assert bool(termination_fn("Hopper-v5")(clamped).all())

@@ -21,7 +21,8 @@ class DatasetStats:
         obs_mean, obs_std: over every step's ``observation``.
         delta_mean, delta_std: of ``next_obs - obs`` over transitions with a valid next observation.
         reward_mean, reward_std: of ``("next", "reward")``, shape ``[1]``.
-        obs_min, obs_max: elementwise range of ``observation``.
+        obs_min, obs_max: elementwise range of every state in the data: ``observation`` and the
+            valid ``("next", "observation")`` (which alone hold the terminal states).
         eps: the floor applied to the standard deviations.
 
     Examples:
@@ -70,7 +71,12 @@ def compute_stats(data: TensorDictBase, eps: float = 1e-6) -> DatasetStats:
         ([1.0], [1.0])
     """
     obs = data.get(keys.OBSERVATION).double()
-    delta = (data.get(keys.NEXT_OBSERVATION).double() - obs)[data.get(keys.VALID_NEXT)]
+    valid = data.get(keys.VALID_NEXT)
+    delta = (data.get(keys.NEXT_OBSERVATION).double() - obs)[valid]
+    # the range every state in the data reaches: terminal states exist only as next observations
+    # (a fallen Hopper), and an imagined state clamped to the observations' range alone could
+    # never reach them, so a termination rule could not fire
+    seen = torch.cat([obs, data.get(keys.NEXT_OBSERVATION).double()[valid]])
     rew = data.get(keys.REWARD).double()
     width = obs.shape[-1]
 
@@ -85,5 +91,5 @@ def compute_stats(data: TensorDictBase, eps: float = 1e-6) -> DatasetStats:
     rm, rs = ms(rew, 1)
     return DatasetStats(
         obs_mean=om, obs_std=os_, delta_mean=dm, delta_std=ds, reward_mean=rm, reward_std=rs,
-        obs_min=obs.min(0).values.float(), obs_max=obs.max(0).values.float(), eps=eps,
+        obs_min=seen.min(0).values.float(), obs_max=seen.max(0).values.float(), eps=eps,
     )
