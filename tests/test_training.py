@@ -251,3 +251,51 @@ def test_ctrl_c_finishes_the_update_and_leaves_a_resumable_checkpoint(hopper_dat
     resumed = WorldModelTrainer.resume(tmp_path / "part" / "last.pt", hopper_data).fit()
     for (k, a), b in zip(resumed.state_dict().items(), full.state_dict().values()):
         torch.testing.assert_close(a, b, rtol=0, atol=0, msg=k)
+
+
+def test_replay_errors_match_a_hand_rolled_replay_and_can_drive_model_selection(tmp_path):
+    from torchrl_pcm.data import TrajectoryDataset, collect
+    from torchrl_pcm.envs import ImaginedStep
+    from torchrl_pcm.policies import RandomPolicy
+    from torchrl_pcm.training import TrainingConfig, WorldModelTrainer, build_model
+    from torchrl_pcm.training.validation import replay_errors
+
+    data = TrajectoryDataset(collect("Hopper-v5", {"r": RandomPolicy(3, -1.0, 1.0, seed=0)},
+                                     num_episodes=6, max_steps=30, progress=False))
+    torch.manual_seed(0)
+    model = build_model(data, hidden_size=16, encoder_hidden_size=8, embedding_size=4,
+                        decoder_hidden_size=16, ensemble_size=2).eval()
+    episodes = data.episodes([0, 1, 2])
+    got = replay_errors(model, episodes, gamma=0.9)
+    low, high = ImaginedStep(model).observation_bounds()
+    for k in range(2):  # one member alone, step by step: predict, clamp, compare
+        member = model.select_members([k]).eval()
+        errs, sq, n, real, imag = [], 0.0, 0, [], []
+        for e in range(3):
+            length = int(episodes["pcm", "mask"][e].sum())
+            obs, state = episodes["observation"][e, :1], member.initial_state((1,))
+            g_real = g_imag = 0.0
+            for t in range(length):
+                act = episodes["action"][e, t:t + 1].clamp(-1, 1)
+                nxt, rew, state, _ = member.predict_step(obs, act, state)
+                obs = torch.clamp(nxt, low, high)
+                g_imag += 0.9 ** t * float(rew)
+                g_real += 0.9 ** t * float(episodes["next", "reward"][e, t])
+                true_next = episodes["next", "observation"][e, t:t + 1]
+                sq += float((member.normalize_obs(obs) - member.normalize_obs(true_next)).pow(2).mean())
+                n += 1
+            real.append(g_real)
+            imag.append(g_imag)
+        scale = max(real) - min(real)
+        expected = sum(abs(a - b) for a, b in zip(imag, real)) / 3 / scale
+        assert float(got["replay_return_error"][k]) == pytest.approx(expected, rel=1e-4)
+        assert float(got["replay_mse"][k]) == pytest.approx(sq / n, rel=1e-4)
+    config = TrainingConfig(max_updates=6, eval_every=3, batch_episodes=2, chunk_len=10, logger=None,
+                            progress=False, selection_metric="replay_return_error")
+    trainer = WorldModelTrainer(build_model(data, hidden_size=16, encoder_hidden_size=8, embedding_size=4,
+                                            decoder_hidden_size=16), data, config)
+    trainer.fit()
+    assert [set(h) >= {"holdout_mse", "holdout_replay_return_error"} for h in trainer.history] == [True, True]
+    assert trainer.best_score == pytest.approx(min(h["holdout_replay_return_error"] for h in trainer.history))
+    with pytest.raises(ValueError, match="selection_metric must be one of"):
+        TrainingConfig(selection_metric="loss")

@@ -9,6 +9,8 @@ from torchrl.record.loggers import Logger
 __all__ = ["TrainingConfig"]
 
 _LOGGERS = (None, "csv", "wandb", "tensorboard", "mlflow")
+#: what early stopping and the kept best weights minimise on the holdout episodes
+SELECTION_METRICS = ("dynamics_mse", "replay_return_error", "replay_mse")
 
 
 @dataclasses.dataclass
@@ -45,6 +47,10 @@ class TrainingConfig:
             resample of the training episodes. Either way every member draws its own batches.
         num_elites: ensembles: keep only the best ``num_elites`` members by holdout error at
             the end (``None``: keep all).
+        selection_metric: the holdout score early stopping, the best weights and the elites
+            minimise: ``"dynamics_mse"`` (one-step, teacher-forced), or the open-loop replay of
+            the holdout episodes' own actions (:func:`~torchrl_pcm.training.validation.replay_errors`):
+            ``"replay_return_error"`` or ``"replay_mse"``.
 
     Examples:
         >>> TrainingConfig(max_updates=100, lr=3e-4).max_updates
@@ -72,6 +78,7 @@ class TrainingConfig:
     progress: bool = True
     bootstrap: bool = False
     num_elites: int | None = None
+    selection_metric: str = "dynamics_mse"
 
     @classmethod
     def gpu(cls, **overrides) -> TrainingConfig:
@@ -85,6 +92,9 @@ class TrainingConfig:
         for name in ("batch_episodes", "chunk_len", "max_updates", "eval_every", "patience", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainingConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.selection_metric not in SELECTION_METRICS:
+            raise ValueError(f"TrainingConfig.selection_metric must be one of {SELECTION_METRICS}, "
+                             f"got {self.selection_metric!r}")
         if self.num_elites is not None and (isinstance(self.num_elites, bool) or self.num_elites < 1):
             raise ValueError(f"TrainingConfig.num_elites must be None or >= 1, got {self.num_elites!r}")
         if not 0.0 < self.holdout_fraction < 1.0:

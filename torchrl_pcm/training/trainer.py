@@ -22,6 +22,7 @@ from torchrl_pcm.fileio import atomic_torch_save, read_checkpoint
 from torchrl_pcm.keys import MASK
 from torchrl_pcm.objectives import PCMLoss, total_loss
 from torchrl_pcm.training.config import TrainingConfig
+from torchrl_pcm.training.validation import replay_errors
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
 __all__ = ["WorldModelTrainer", "as_dataset", "data_fingerprint"]
@@ -231,7 +232,9 @@ class WorldModelTrainer:
     def _evaluate(self) -> bool:
         """Score the holdout; keep each member's best weights; True when patience is exhausted."""
         t = time.perf_counter()
-        scores = self.member_holdout_errors()
+        mse = self.member_holdout_errors()
+        metric = self.config.selection_metric
+        scores = mse if metric == "dynamics_mse" else replay_errors(self.model, self.holdout_data)[metric]
         score = float(scores.mean())
         self.time_in_eval += time.perf_counter() - t
         if not math.isfinite(score):
@@ -239,11 +242,14 @@ class WorldModelTrainer:
                 f"training diverged by update {self.updates}: the holdout error is {score}; "
                 "nothing non-finite was saved; lower the learning rate"
             )
-        entry = {"updates": self.updates, "holdout_mse": score}
+        entry = {"updates": self.updates, "holdout_mse": float(mse.mean())}
+        if metric != "dynamics_mse":
+            entry[f"holdout_{metric}"] = score
         if len(scores) > 1:
-            entry["member_holdout_mse"] = scores.tolist()
+            entry[f"member_holdout_{'mse' if metric == 'dynamics_mse' else metric}"] = scores.tolist()
         self.history.append(entry)
-        self._log({"holdout/dynamics_mse": score})
+        self._log({f"holdout/{metric}": score} if metric == "dynamics_mse"
+                  else {"holdout/dynamics_mse": entry["holdout_mse"], f"holdout/{metric}": score})
         improved = scores < self.member_scores
         if bool(improved.any()):
             self._keep_best(improved)

@@ -1,0 +1,84 @@
+"""Which validation measure, computed from data alone, predicts a model's OPE error?
+
+    PYTHONPATH=. python benchmarks/validation_measures.py /tmp/cal/hopper /tmp/cal/halfcheetah
+
+Reads finished benchmark runs (``torchrl-pcm benchmark ... --out DIR``; ensemble runs give one
+point per member and seed, single-model runs one per seed). For every saved model it recomputes,
+on the holdout episodes its training held out (same split seed), the one-step dynamics MSE that
+early stopping uses today and the open-loop replay errors of
+:func:`torchrl_pcm.training.validation.replay_errors`, and correlates each with the model's
+normalised absolute OPE error on the run's targets (Spearman over all points, and the mean of the
+per-seed Spearman). Prints a markdown table. The true values are read only to score the
+measures, never to choose anything.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy import stats
+
+from torchrl_pcm.data import TrajectoryDataset
+from torchrl_pcm.metrics import absolute_error
+from torchrl_pcm.training import TrainingConfig, WorldModelTrainer
+from torchrl_pcm.training.validation import replay_errors
+from torchrl_pcm.world_model import PolicyConditionedWorldModel
+
+MEASURES = ("one-step MSE", "replay return error", "replay MSE")
+
+
+def points(run: Path, kind: str) -> list[dict]:
+    results = json.loads((run / "results.json").read_text())
+    names = list(results["true_values"])
+    truth = [results["true_values"][n]["value"] for n in names]
+    dataset = TrajectoryDataset.load(run / "data")
+    out = []
+    for seed, by_name in results["estimate_details"][kind].items():
+        model = PolicyConditionedWorldModel.load(run / f"seed{seed}" / f"{kind.lower()}.pt").eval()
+        config = TrainingConfig(seed=int(seed), logger=None, progress=False)
+        trainer = WorldModelTrainer(model, dataset, config)  # the run's own holdout split
+        one_step = trainer.member_holdout_errors()
+        replay = replay_errors(model, trainer.holdout_data)
+        members = ([by_name[n]["member_values"] for n in names] if by_name[names[0]].get("member_values")
+                   else [[by_name[n]["value"]] for n in names])
+        values = np.array(members)  # [targets, K]
+        for k in range(values.shape[1]):
+            out.append({"seed": int(seed), "member": k, "ope_error": absolute_error(truth, values[:, k]),
+                        "one-step MSE": float(one_step[k]), "replay return error": float(replay["replay_return_error"][k]),
+                        "replay MSE": float(replay["replay_mse"][k])})
+    return out
+
+
+def spearman(x, y) -> float:
+    return float(stats.spearmanr(x, y).statistic) if len(set(x)) > 1 and len(set(y)) > 1 else math.nan
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("runs", nargs="+", type=Path)
+    parser.add_argument("--methods", nargs="+", default=["PCM", "PAM"])
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    print("| run | method | points | " + " | ".join(f"Spearman: {m} (per seed)" for m in MEASURES) + " |")
+    print("|---|---|---|" + "---|" * len(MEASURES))
+    for run in args.runs:
+        for kind in args.methods:
+            pts = points(run, kind)
+            err = [p["ope_error"] for p in pts]
+            cells = []
+            for m in MEASURES:
+                per_seed = [spearman([p[m] for p in pts if p["seed"] == s], [p["ope_error"] for p in pts if p["seed"] == s])
+                            for s in sorted({p["seed"] for p in pts})]
+                cells.append(f"{spearman([p[m] for p in pts], err):+.2f} ({np.nanmean(per_seed):+.2f})")
+            print(f"| {run.name} | {kind} | {len(pts)} | " + " | ".join(cells) + " |", flush=True)
+            (run / f"validation_{kind.lower()}.json").write_text(json.dumps(pts, indent=1))
+
+
+if __name__ == "__main__":
+    main()
