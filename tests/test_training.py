@@ -255,7 +255,7 @@ def test_ctrl_c_finishes_the_update_and_leaves_a_resumable_checkpoint(hopper_dat
 
 def test_replay_errors_match_a_hand_rolled_replay_and_can_drive_model_selection(tmp_path):
     from torchrl_pcm.data import TrajectoryDataset, collect
-    from torchrl_pcm.envs import ImaginedStep
+    from torchrl_pcm.envs import ImaginedStep, termination_fn
     from torchrl_pcm.policies import RandomPolicy
     from torchrl_pcm.training import TrainingConfig, WorldModelTrainer, build_model
     from torchrl_pcm.training.validation import replay_errors
@@ -275,11 +275,14 @@ def test_replay_errors_match_a_hand_rolled_replay_and_can_drive_model_selection(
             length = int(episodes["pcm", "mask"][e].sum())
             obs, state = episodes["observation"][e, :1], member.initial_state((1,))
             g_real = g_imag = 0.0
+            alive = True
             for t in range(length):
                 act = episodes["action"][e, t:t + 1].clamp(-1, 1)
-                nxt, rew, state, _ = member.predict_step(obs, act, state)
-                obs = torch.clamp(nxt, low, high)
-                g_imag += 0.9 ** t * float(rew)
+                if alive:  # after the rule fires the row keeps its last state, as in OPE
+                    nxt, rew, state, _ = member.predict_step(obs, act, state)
+                    obs = torch.clamp(nxt, low, high)
+                    g_imag += 0.9 ** t * float(rew)
+                    alive = not bool(termination_fn("Hopper-v5")(obs).any())
                 g_real += 0.9 ** t * float(episodes["next", "reward"][e, t])
                 true_next = episodes["next", "observation"][e, t:t + 1]
                 sq += float((member.normalize_obs(obs) - member.normalize_obs(true_next)).pow(2).mean())

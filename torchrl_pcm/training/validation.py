@@ -32,8 +32,10 @@ def replay_errors(model, episodes: TensorDictBase, gamma: float = DEFAULT_GAMMA)
         the range of the real returns (the normalisation of OPE's absolute error; the mean
         ``|real return|`` when all are equal); ``"replay_mse"``: the squared error of the
         normalised imagined observations against the real ones, averaged over real steps.
-        Rollouts run the episode's real length with no termination rule: only the dynamics
-        (and the clamp) are judged.
+        Rollouts run at most the episode's real length and end where OPE's would: at the
+        task's termination rule (``model.env_id``; none if unknown), so a model whose imagined
+        hopper falls too early is charged for the lost rewards; a finished row keeps its last
+        state.
 
     Examples:
         >>> from torchrl_pcm.data import TrajectoryDataset, collect
@@ -55,7 +57,7 @@ def replay_errors(model, episodes: TensorDictBase, gamma: float = DEFAULT_GAMMA)
     dev = model.action_low.device
     episodes = episodes.to(dev)
     mask = episodes.get(MASK)
-    env = PCMEnv(model, termination="none", max_steps=None)  # puts the model in eval mode
+    env = PCMEnv(model, max_steps=None)  # OPE's termination; puts the model in eval mode
     try:
         start = TensorDict({"observation": episodes.get("observation")[:, 0].repeat(K, 1)}, [K * E], device=dev)
         if env.step_module.tracks_member:
@@ -66,7 +68,8 @@ def replay_errors(model, episodes: TensorDictBase, gamma: float = DEFAULT_GAMMA)
         model.train(was_training)
     steps = mask.repeat(K, 1)
     real_return = discounted_return(episodes.get(("next", "reward")).squeeze(-1) * mask, gamma)[0]
-    imagined = discounted_return(traj.get(("next", "reward")).squeeze(-1).double() * steps, gamma)[0]
+    imagined = discounted_return(traj.get(("next", "reward")).squeeze(-1).double() * steps, gamma,
+                                 traj.get(("next", "done")).squeeze(-1))[0]
     scale = float(real_return.max() - real_return.min()) or float(real_return.abs().mean()) or 1.0
     return_error = ((imagined.reshape(K, E) - real_return).abs() / scale).mean(-1)
     valid = (steps & episodes.get(VALID_NEXT).repeat(K, 1)).double()
