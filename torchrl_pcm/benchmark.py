@@ -78,6 +78,8 @@ class BenchmarkConfig:
             each method's interval coverage, the members' own errors and how their errors
             correlate.
         confidence: level of the reported intervals (coverage is measured at this level).
+        selection_metric: the holdout score that picks each model's kept weights (see
+            :class:`~torchrl_pcm.training.TrainingConfig`).
         num_rollouts, eval_max_steps, gamma: OPE settings (``evaluate(num_rollouts=,
             max_steps=eval_max_steps)``); ``eval_max_steps=None`` uses ``max_steps``. The true
             values are measured over the same number of steps (:attr:`eval_steps`). The old
@@ -116,6 +118,7 @@ class BenchmarkConfig:
     ensemble_size: int = 1
     bootstrap: bool = False
     confidence: float = 0.9
+    selection_metric: str = "dynamics_mse"
     num_rollouts: int = 10
     eval_max_steps: int | None = None
     gamma: float = DEFAULT_GAMMA
@@ -235,7 +238,7 @@ def _train(c: BenchmarkConfig, dataset: TrajectoryDataset, kind: str, seed: int,
     torch.manual_seed(seed)
     model = build_model(dataset, policy_conditioned=kind == "PCM", **{"ensemble_size": c.ensemble_size, **c.model})
     config = TrainingConfig(
-        bootstrap=c.bootstrap,
+        bootstrap=c.bootstrap, selection_metric=c.selection_metric,
         max_updates=c.max_updates, max_time_s=c.max_time_s, seed=seed, batch_episodes=c.batch_episodes,
         lr=c.lr, action_weight=c.action_weight if kind == "PCM" else 0.0,
         eval_every=c.eval_every or max(1, min(200, c.max_updates // 4)), patience=c.patience or 10**6,
