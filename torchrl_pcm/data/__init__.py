@@ -1,5 +1,5 @@
 """Data: collecting transitions from real envs, and TrajectoryDataset (validation, episodes,
-format adapters, storage).
+format adapters, storage), in memory or memory-mapped for data larger than RAM.
 
 Real-env factories live in :mod:`torchrl_pcm.envs.factory` and ground-truth values in
 :mod:`torchrl_pcm.evaluation.true_value`; this package never imports ``torchrl_pcm.evaluation``.
@@ -17,6 +17,8 @@ from torchrl_pcm.data.dataset import (
     TrajectoryDataset,
 )
 from torchrl_pcm.data.info import DatasetInfo
+from torchrl_pcm.data.memmap import MemmapTrajectoryDataset
+from torchrl_pcm.data.storage import DatasetWriter
 
 __all__ = [
     "EPISODE_INDEX_KEY",
@@ -25,6 +27,8 @@ __all__ = [
     "VALID_NEXT_KEY",
     "DatasetInfo",
     "DatasetStats",
+    "DatasetWriter",
+    "MemmapTrajectoryDataset",
     "TrajectoryDataset",
     "collect",
     "collect_seeds",

@@ -289,17 +289,8 @@ class TrajectoryDataset:
         Keys: those of :meth:`episodes`. Padding is zeros with ``("pcm", "mask") = False``.
         """
         if self._padded is None:
-            starts, lengths = self._bounds()
-            E, T = self.num_episodes, int(lengths.max())
-            flat = self._data.select(*_EPISODE_KEYS)
-            mask = torch.arange(T).unsqueeze(0) < lengths.unsqueeze(1)
-            padded = flat[:1].expand(E * T).reshape(E, T).clone().zero_()
-            # the mask's row-major order is the order of the rows of `flat`
-            padded[mask] = flat
-            padded.set(MASK_KEY, mask)
-            padded.set(TIME_KEY, torch.arange(T).expand(E, T).clone())
-            padded.set(EPISODE_INDEX_KEY, torch.arange(E).unsqueeze(1).expand(E, T).clone())
-            self._padded = padded
+            lengths = self._bounds()[1]
+            self._padded = _pad_episodes(self._data, lengths, torch.arange(self.num_episodes))
         return self._padded
 
     def episodes(self, indices: Sequence[int] | torch.Tensor | None = None) -> TensorDict:
@@ -321,6 +312,18 @@ class TrajectoryDataset:
         T = int(self._bounds()[1][idx].max()) if idx.numel() else 0
         return p[idx, :T]
 
+    def _row_blocks(self):
+        """The validated rows, as TensorDicts of whole episodes in order (here: one block)."""
+        yield self._data
+
+    def _field_keys(self) -> list:
+        """The keys of the stored fields (every tensor of :attr:`data`)."""
+        return [k for k in self._data.keys(True, True) if isinstance(self._data.get(k), torch.Tensor)]
+
+    def _field_blocks(self, key):
+        """One field's rows, in order, as CPU tensors (here: one block)."""
+        yield self._data.get(key)
+
     # ------------------------------------------------------------------ persistence
     def save(self, directory: str | os.PathLike, overwrite: bool = False) -> Path:
         """Write the dataset to ``directory`` (raw tensor files + ``dataset.json``), atomically.
@@ -340,8 +343,16 @@ class TrajectoryDataset:
         return save_dataset(self, directory, overwrite=overwrite)
 
     @classmethod
-    def load(cls, directory: str | os.PathLike) -> TrajectoryDataset:
+    def load(cls, directory: str | os.PathLike, mmap: bool = False) -> TrajectoryDataset:
         """Load a dataset written by :meth:`save`: tensors only, read-only, every file checked.
+
+        Args:
+            directory: a directory written by :meth:`save` or
+                :class:`~torchrl_pcm.data.storage.DatasetWriter`.
+            mmap: map the files instead of reading them into memory: a
+                :class:`~torchrl_pcm.data.memmap.MemmapTrajectoryDataset` with the same
+                episodes, for data larger than RAM (training then reads only the episodes it
+                samples).
 
         Raises:
             FileNotFoundError: ``directory`` is not a saved dataset.
@@ -353,4 +364,31 @@ class TrajectoryDataset:
         """
         from torchrl_pcm.data.storage import load_dataset
 
-        return load_dataset(directory, cls=cls)
+        return load_dataset(directory, cls=cls, mmap=mmap)
+
+
+def _pad_episodes(flat: TensorDictBase, lengths: torch.Tensor, episode_index: torch.Tensor,
+                 length: int | None = None) -> TensorDict:
+    """Episodes ``[E, T]`` padded with zeros from their rows laid end to end (``flat``, ``[sum(lengths)]``).
+
+    Keys: those of :meth:`TrajectoryDataset.episodes`; ``("pcm", "episode_index")`` is
+    ``episode_index`` ``[E]``, and ``T`` is ``length`` (default: the longest episode).
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> flat = TensorDict({"observation": torch.arange(5.0).unsqueeze(-1)}, [5])
+        >>> p = _pad_episodes(flat, torch.tensor([2, 3]), torch.tensor([7, 8]))
+        >>> p["observation"].squeeze(-1).tolist(), p["pcm", "mask"].tolist()
+        ([[0.0, 1.0, 0.0], [2.0, 3.0, 4.0]], [[True, True, False], [True, True, True]])
+    """
+    E = len(lengths)
+    T = int(lengths.max()) if length is None else int(length)
+    flat = flat.select(*(k for k in _EPISODE_KEYS if k in flat.keys(True, True)))
+    mask = torch.arange(T).unsqueeze(0) < lengths.unsqueeze(1)
+    padded = flat[:1].expand(E * T).reshape(E, T).clone().zero_()
+    # the mask's row-major order is the order of the rows of `flat`
+    padded[mask] = flat
+    padded.set(MASK_KEY, mask)
+    padded.set(TIME_KEY, torch.arange(T).expand(E, T).clone())
+    padded.set(EPISODE_INDEX_KEY, episode_index.unsqueeze(1).expand(E, T).clone())
+    return padded

@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 
 import torch
 from tensordict import TensorDictBase
 
 from torchrl_pcm import keys
 
-__all__ = ["DatasetStats", "compute_stats"]
+__all__ = ["DatasetStats", "compute_stats", "compute_stats_chunked"]
 
 
 @dataclasses.dataclass
@@ -92,4 +92,73 @@ def compute_stats(data: TensorDictBase, eps: float = 1e-6) -> DatasetStats:
     return DatasetStats(
         obs_mean=om, obs_std=os_, delta_mean=dm, delta_std=ds, reward_mean=rm, reward_std=rs,
         obs_min=seen.min(0).values.float(), obs_max=seen.max(0).values.float(), eps=eps,
+    )
+
+
+class _Moments:
+    """Count, mean and sum of squared deviations of rows, merged block by block (Chan et al.)."""
+
+    def __init__(self, width: int):
+        self.n, self.mean, self.m2 = 0, torch.zeros(width, dtype=torch.float64), torch.zeros(width, dtype=torch.float64)
+
+    def add(self, x: torch.Tensor) -> None:
+        nb = x.shape[0]
+        if nb == 0:
+            return
+        mb = x.mean(0)
+        m2b = (x - mb).pow(2).sum(0)
+        n = self.n + nb
+        delta = mb - self.mean
+        self.mean = self.mean + delta * (nb / n)
+        self.m2 = self.m2 + m2b + delta.pow(2) * (self.n * nb / n)
+        self.n = n
+
+    def mean_std(self, eps: float) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.n == 0:
+            return torch.zeros(len(self.mean)), torch.ones(len(self.mean))
+        return self.mean.float(), (self.m2 / self.n).sqrt().clamp_min(eps).float()
+
+
+def compute_stats_chunked(blocks: Iterable[TensorDictBase], eps: float = 1e-6) -> DatasetStats:
+    """:func:`compute_stats` over rows that arrive in blocks, holding one block at a time.
+
+    One block gives exactly :func:`compute_stats`'s result; several are merged in float64 (means
+    and variances by Chan et al.'s pairwise update), equal to it up to float64 rounding before
+    the cast to float32.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({"observation": torch.randn(10, 2), "next": {
+        ...     "observation": torch.randn(10, 2), "reward": torch.randn(10, 1)},
+        ...     "pcm": {"valid_next": torch.ones(10, dtype=torch.bool)}}, [10])
+        >>> whole, parts = compute_stats(td), compute_stats_chunked([td[:3], td[3:7], td[7:]])
+        >>> all(torch.allclose(getattr(whole, f), getattr(parts, f)) for f in ("obs_std", "delta_mean"))
+        True
+    """
+    blocks = iter(blocks)
+    first = next(blocks, None)
+    if first is None:
+        raise ValueError("compute_stats_chunked needs at least one block of rows")
+    second = next(blocks, None)
+    if second is None:
+        return compute_stats(first, eps)
+    width = first.get(keys.OBSERVATION).shape[-1]
+    obs_m, delta_m, rew_m = _Moments(width), _Moments(width), _Moments(1)
+    low = torch.full((width,), float("inf"), dtype=torch.float64)
+    high = torch.full((width,), float("-inf"), dtype=torch.float64)
+    for block in (first, second, *blocks):
+        obs = block.get(keys.OBSERVATION).double()
+        valid = block.get(keys.VALID_NEXT)
+        nxt = block.get(keys.NEXT_OBSERVATION).double()
+        obs_m.add(obs)
+        delta_m.add((nxt - obs)[valid])
+        rew_m.add(block.get(keys.REWARD).double())
+        seen = torch.cat([obs, nxt[valid]])  # every state in the data, as compute_stats
+        low, high = torch.minimum(low, seen.min(0).values), torch.maximum(high, seen.max(0).values)
+    om, os_ = obs_m.mean_std(eps)
+    dm, ds = delta_m.mean_std(eps)
+    rm, rs = rew_m.mean_std(eps)
+    return DatasetStats(
+        obs_mean=om, obs_std=os_, delta_mean=dm, delta_std=ds, reward_mean=rm, reward_std=rs,
+        obs_min=low.float(), obs_max=high.float(), eps=eps,
     )
