@@ -27,6 +27,13 @@ class PCMLoss(LossModule):
         logvar_bound_weight: weight of the log-variance bound penalty (paper's code: 0.01).
         dynamics_loss: ``"nll"`` (Gaussian NLL, default) or ``"mse"``.
         termination_weight: weight of the BCE of a learned termination head, when the model has one.
+        count_reducer: training across processes: a function that turns this process's step
+            counts ``[2, K]`` (the steps with a usable next observation, then all real steps,
+            per member) into the counts of the whole batch over every process (an all-reduce
+            sum). Each term is then this process's share of the whole batch's mean, and the sum
+            of the processes' gradients is the gradient of one process holding the whole batch.
+            :class:`~torchrl_pcm.training.WorldModelTrainer` sets it when it trains across
+            processes; ``None`` (default): this batch is the whole batch.
 
     The encoder state at the chunk's first step is read from the input, TorchRL-style:
     ``("pcm", "hidden")`` ``[B, T, layers, H]`` and ``("pcm", "embedding")`` ``[B, T, E]``, of which
@@ -74,6 +81,7 @@ class PCMLoss(LossModule):
         logvar_bound_weight: float = 0.01,
         dynamics_loss: str = "nll",
         termination_weight: float = 1.0,
+        count_reducer=None,
     ):
         super().__init__()
         if dynamics_loss not in ("nll", "mse"):
@@ -86,6 +94,7 @@ class PCMLoss(LossModule):
         self.logvar_bound_weight = logvar_bound_weight
         self.dynamics_loss = dynamics_loss
         self.termination_weight = termination_weight
+        self.count_reducer = count_reducer
 
     @property
     def in_keys(self):
@@ -129,11 +138,15 @@ class PCMLoss(LossModule):
         target = torch.where(dyn_mask.unsqueeze(-1), target, torch.zeros_like(target))
         sq_err = (pred.loc - target).pow(2)
         dyn_weight = dyn_mask.to(obs.dtype)
-        member_mse = _member_means(sq_err.mean(-1), dyn_weight, K)
+        weight = mask.to(obs.dtype)
+        dyn_total, step_total = _member_totals(dyn_weight, K), _member_totals(weight, K)
+        if self.count_reducer is not None:
+            dyn_total, step_total = self.count_reducer(torch.stack([dyn_total, step_total])).unbind(0)
+        member_mse = _member_means(sq_err.mean(-1), dyn_weight, dyn_total)
         mse = member_mse.sum()
         if self.dynamics_loss == "nll":
             nll = 0.5 * (sq_err * torch.exp(-pred.logvar) + pred.logvar).mean(-1)
-            loss_dynamics = _member_means(nll, dyn_weight, K).sum()
+            loss_dynamics = _member_means(nll, dyn_weight, dyn_total).sum()
         else:
             loss_dynamics = mse
         out = {
@@ -142,12 +155,11 @@ class PCMLoss(LossModule):
             "dynamics_mse": mse.detach() / K,
             "member_dynamics_mse": member_mse.detach(),
         }
-        weight = mask.to(obs.dtype)
         if model.policy_conditioned:
             dist = model.decode(obs, embeddings)
             margin = 1e-3 * (model.action_high - model.action_low)
             clamped = torch.maximum(torch.minimum(action, model.action_high - margin), model.action_low + margin)
-            action_nll = _member_means(-dist.log_prob(clamped), weight, K).sum()
+            action_nll = _member_means(-dist.log_prob(clamped), weight, step_total).sum()
             out["loss_action"] = self.action_weight * action_nll
             out["action_nll"] = action_nll.detach() / K
         else:
@@ -157,19 +169,27 @@ class PCMLoss(LossModule):
             bce = F.binary_cross_entropy_with_logits(
                 pred.termination_logit.squeeze(-1), terminated, reduction="none"
             )
-            out["loss_termination"] = self.termination_weight * _member_means(bce, weight, K).sum()
+            out["loss_termination"] = self.termination_weight * _member_means(bce, weight, step_total).sum()
         result = TensorDict(out, batch_size=[])
         if last_state is not None:
             result.set("pcm", last_state.detach())
         return result
 
 
-def _member_means(values: torch.Tensor, weight: torch.Tensor, ensemble_size: int) -> torch.Tensor:
-    """Weighted means ``[K]`` of ``values`` over each member's steps (``[*steps]``, member first)."""
+def _member_totals(weight: torch.Tensor, ensemble_size: int) -> torch.Tensor:
+    """Each member's total weight ``[K]`` (``weight`` ``[*steps]``, member first)."""
     if ensemble_size == 1:
-        return ((values * weight).sum() / weight.sum().clamp_min(1.0)).reshape(1)
+        return weight.sum().reshape(1)
+    return weight.sum(tuple(range(1, weight.ndim)))
+
+
+def _member_means(values: torch.Tensor, weight: torch.Tensor, total: torch.Tensor) -> torch.Tensor:
+    """Weighted means ``[K]`` of ``values`` over each member's steps, divided by ``total`` ``[K]``
+    (the members' total weights, here or over the whole batch of every process)."""
+    if total.shape == (1,):  # one model: every step is its
+        return ((values * weight).sum() / total.clamp_min(1.0)).reshape(1)
     dims = tuple(range(1, values.ndim))
-    return (values * weight).sum(dims) / weight.sum(dims).clamp_min(1.0)
+    return (values * weight).sum(dims) / total.clamp_min(1.0)
 
 
 def total_loss(losses: TensorDictBase) -> torch.Tensor:

@@ -11,6 +11,8 @@ __all__ = ["TrainingConfig"]
 _LOGGERS = (None, "csv", "wandb", "tensorboard", "mlflow")
 #: what early stopping and the kept best weights minimise on the holdout episodes
 SELECTION_METRICS = ("dynamics_mse", "replay_return_error", "replay_mse")
+#: how the ranks of a run across processes choose their episodes
+_SAMPLINGS = ("independent", "shard")
 
 
 @dataclasses.dataclass
@@ -24,7 +26,8 @@ class TrainingConfig:
     larger-budget setting.
 
     Args:
-        batch_episodes: episodes per batch (paper: 32).
+        batch_episodes: episodes per batch (paper: 32); across processes, the batch of all ranks
+            together.
         chunk_len: truncated-BPTT chunk length; the encoder state is carried across chunks, so z_t
             always depends on the whole history from the episode start (paper's code: 50).
         lr, weight_decay, grad_clip: Adam settings and gradient-norm clipping.
@@ -51,6 +54,11 @@ class TrainingConfig:
             minimise: ``"dynamics_mse"`` (one-step, teacher-forced), or the open-loop replay of
             the holdout episodes' own actions (:func:`~torchrl_pcm.training.validation.replay_errors`):
             ``"replay_return_error"`` or ``"replay_mse"``.
+        distributed_sampling: training across processes (:mod:`~torchrl_pcm.training.distributed`):
+            ``"independent"``: each rank draws its share of every batch from its own random
+            stream; ``"shard"``: every rank draws the whole batch from the common stream and
+            keeps its share, which makes the run equal to a single-process run up to float
+            rounding. One process: no effect.
 
     Examples:
         >>> TrainingConfig(max_updates=100, lr=3e-4).max_updates
@@ -79,6 +87,7 @@ class TrainingConfig:
     bootstrap: bool = False
     num_elites: int | None = None
     selection_metric: str = "dynamics_mse"
+    distributed_sampling: str = "independent"
 
     @classmethod
     def gpu(cls, **overrides) -> TrainingConfig:
@@ -97,5 +106,8 @@ class TrainingConfig:
                              f"got {self.selection_metric!r}")
         if self.num_elites is not None and (isinstance(self.num_elites, bool) or self.num_elites < 1):
             raise ValueError(f"TrainingConfig.num_elites must be None or >= 1, got {self.num_elites!r}")
+        if self.distributed_sampling not in _SAMPLINGS:
+            raise ValueError(f"TrainingConfig.distributed_sampling must be one of {_SAMPLINGS}, "
+                             f"got {self.distributed_sampling!r}")
         if not 0.0 < self.holdout_fraction < 1.0:
             raise ValueError(f"holdout_fraction must be in (0, 1), got {self.holdout_fraction}")

@@ -15,13 +15,16 @@ from pathlib import Path
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from torch.nn.parallel import DistributedDataParallel
 from torchrl.record.loggers import Logger, get_logger
 from tqdm.auto import tqdm
 
+from torchrl_pcm.data.memmap import MemmapTrajectoryDataset
 from torchrl_pcm.fileio import atomic_torch_save, read_checkpoint
 from torchrl_pcm.keys import MASK
 from torchrl_pcm.objectives import PCMLoss, total_loss
 from torchrl_pcm.training.config import TrainingConfig
+from torchrl_pcm.training.distributed import init_distributed, rank_seed
 from torchrl_pcm.training.validation import replay_errors
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
@@ -44,11 +47,27 @@ class WorldModelTrainer:
     stops when no member improved for ``patience`` evaluations, and ``config.num_elites`` keeps
     the best members.
 
+    An in-memory dataset is padded into one TensorDict once, so a batch is one index operation;
+    a memory-mapped one (``TrajectoryDataset.load(path, mmap=True)``) is never held whole: each
+    batch, and each holdout evaluation's batches, gather only their own episodes from the files,
+    with the same values, so both give the same weights.
+
+    Across processes (``distributed``, launched by ``torchrun``; see
+    :mod:`~torchrl_pcm.training.distributed`) the loss is wrapped in
+    :class:`~torch.nn.parallel.DistributedDataParallel`: each rank trains on its share of every
+    batch of ``batch_episodes`` episodes, the gradients are all-reduced, rank 0 writes the
+    checkpoints and logs, and ensembles train the same way (every rank holds every member and
+    a share of each member's episodes).
+
     Args:
         model: the world model to train (its normalisation statistics should come from the data).
-        dataset: a :class:`~torchrl_pcm.data.TrajectoryDataset`.
+        dataset: a :class:`~torchrl_pcm.data.TrajectoryDataset` (or a
+            :class:`~torchrl_pcm.data.memmap.MemmapTrajectoryDataset`).
         config: a :class:`TrainingConfig`.
         out_dir: where checkpoints (``last.pt``, ``best.pt``) and logs go; ``None`` keeps nothing.
+        distributed: ``None`` (default): one process; a
+            :class:`~torchrl_pcm.training.distributed.DistributedContext`, or ``True`` to join
+            the process group torchrun describes (:func:`~torchrl_pcm.training.distributed.init_distributed`).
 
     Examples:
         >>> from torchrl_pcm.data import TrajectoryDataset, collect
@@ -71,19 +90,29 @@ class WorldModelTrainer:
         dataset,
         config: TrainingConfig | None = None,
         out_dir: str | os.PathLike | None = None,
+        distributed=None,
     ):
         self.config = config = config or TrainingConfig()
         dataset = as_dataset(dataset)
         self.model = model
         self.out_dir = Path(out_dir) if out_dir is not None else None
+        self.dist = _context(distributed)
         self.loss = PCMLoss(model, action_weight=config.action_weight, dynamics_loss=config.dynamics_loss)
         self.optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
         train_set, holdout_set = dataset.split(config.holdout_fraction, seed=config.seed)
         device = next(model.parameters()).device
-        # padded once, so sampling a batch is a single index operation
-        self.train_data = train_set.episodes(range(train_set.num_episodes)).to(device)
-        self.holdout_data = holdout_set.episodes(range(holdout_set.num_episodes)).to(device)
-        self.train_lengths = self.train_data.get(MASK).sum(-1)
+        if isinstance(train_set, MemmapTrajectoryDataset):
+            # larger than memory, maybe: every batch gathers its own episodes from the files
+            self.train_data = self.holdout_data = None
+            self._train_set, self._holdout_set = train_set, holdout_set
+            self.train_lengths = train_set.episode_lengths.to(device)
+        else:
+            # padded once, so sampling a batch is a single index operation
+            self.train_data = train_set.episodes(range(train_set.num_episodes)).to(device)
+            self.holdout_data = holdout_set.episodes(range(holdout_set.num_episodes)).to(device)
+            self.train_lengths = self.train_data.get(MASK).sum(-1)
+            self._train_set = self._holdout_set = None
+        self._holdout_lengths = holdout_set.episode_lengths
         self.data_fingerprint = data_fingerprint(dataset)
         self.generator = torch.Generator().manual_seed(config.seed)
         K = model.ensemble_size
@@ -110,16 +139,46 @@ class WorldModelTrainer:
         self.time_in_model = 0.0
         self.time_in_eval = 0.0
         self.transitions_seen = 0
+        self._ddp = None
+        if self.dist is not None:
+            self._init_distributed()
+
+    def _init_distributed(self) -> None:
+        d, c = self.dist, self.config
+        if c.batch_episodes < d.world_size:
+            raise ValueError(f"TrainingConfig.batch_episodes={c.batch_episodes} is smaller than the "
+                             f"{d.world_size} processes: every rank needs at least one episode per batch")
+        if c.distributed_sampling == "independent" and d.rank > 0:
+            # after the member pools, which every rank shares: from here on, each rank's own stream
+            self.generator.manual_seed(rank_seed(c.seed, d.rank))
+        # each term is this rank's share of the whole batch's mean (counts all-reduced): the sum of
+        # the ranks' gradients is the single-process gradient on the same episodes
+        train_loss = PCMLoss(self.model, action_weight=c.action_weight, dynamics_loss=c.dynamics_loss,
+                             count_reducer=d.all_reduce)
+        self._ddp = DistributedDataParallel(train_loss, forward_sync_buffers=False)
+
+    def _sharded(self) -> bool:
+        """Across processes with shard sampling: the batch indices are the whole batch's."""
+        return self.dist is not None and self.config.distributed_sampling == "shard"
+
+    def _is_main(self) -> bool:
+        return self.dist is None or self.dist.is_main
+
+    def _agree(self, flags: list[bool]) -> list[bool]:
+        """Stop flags every rank acts on together: any rank's (Ctrl-C, time budget)."""
+        if self.dist is None:
+            return flags
+        return [bool(x) for x in self.dist.all_reduce(torch.tensor(flags, dtype=torch.int32), "max")]
 
     # ------------------------------------------------------------------ loop
     def fit(self) -> PolicyConditionedWorldModel:
         """Train until ``max_updates``, the time budget or early stopping; restore the best weights."""
         c = self.config
         if self.updates == 0:
-            torch.manual_seed(c.seed)
+            torch.manual_seed(c.seed if self.dist is None else rank_seed(c.seed, self.dist.rank))
         self._open_logger()
         start = time.perf_counter()
-        bar = tqdm(total=c.max_updates, initial=self.updates, disable=not c.progress,
+        bar = tqdm(total=c.max_updates, initial=self.updates, disable=not (c.progress and self._is_main()),
                    desc="train " + ("PCM" if self.model.policy_conditioned else "PAM"), unit="upd")
         stopped_early = False
         with _deferred_interrupt() as interrupted:
@@ -128,6 +187,8 @@ class WorldModelTrainer:
                     losses = self._update()
                     bar.update(1)
                     if self.updates % c.log_every == 0:
+                        if self.dist is not None:
+                            losses = self._whole_batch_losses(losses)
                         self._log({f"train/{k}": v.item() for k, v in losses.items()
                                    if isinstance(v, torch.Tensor) and v.ndim == 0})
                         bar.set_postfix(loss=f"{total_loss(losses).item():.3f}",
@@ -137,12 +198,14 @@ class WorldModelTrainer:
                         break
                     if c.checkpoint_every and self.updates % c.checkpoint_every == 0:
                         self.save_checkpoint()
-                    if interrupted():  # Ctrl-C: finish the update, keep a resumable checkpoint
+                    stop, out_of_time = self._agree(
+                        [interrupted(), c.max_time_s is not None and time.perf_counter() - start > c.max_time_s])
+                    if stop:  # Ctrl-C: finish the update, keep a resumable checkpoint
                         path = self.save_checkpoint()
                         raise KeyboardInterrupt(
                             f"training interrupted after update {self.updates}"
                             + (f"; resume with the checkpoint {path}" if path else ""))
-                    if c.max_time_s is not None and time.perf_counter() - start > c.max_time_s:
+                    if out_of_time:
                         break
             finally:
                 bar.close()
@@ -160,7 +223,10 @@ class WorldModelTrainer:
         c = self.config
         if self._batch is None:
             K, n = self.model.ensemble_size, len(self.train_lengths)
-            shape = (c.batch_episodes,) if K == 1 else (K, c.batch_episodes)
+            B = c.batch_episodes
+            if self.dist is not None and not self._sharded():
+                B = self.dist.share(B)  # this rank's share, from its own stream
+            shape = (B,) if K == 1 else (K, B)
             idx = torch.randint(n, shape, generator=self.generator)
             if self.member_pools is not None:
                 idx = self.member_pools.gather(1, idx)
@@ -173,21 +239,40 @@ class WorldModelTrainer:
         return chunk
 
     def _set_batch(self, indices: torch.Tensor, t0: int = 0, state=None):
-        """Episodes ``indices`` (``[B]``, or ``[K, B]``: member k's in row k), cut to the longest."""
+        """Episodes ``indices`` (``[B]``, or ``[K, B]``: member k's in row k), cut to the longest.
+
+        With shard sampling across processes, ``indices`` and ``state`` are the whole batch's and
+        this rank keeps its share; every rank runs as many chunks as the batch's longest episode.
+        """
         longest = int(self.train_lengths[indices].max())
         self._batch_indices = indices
-        self._batch = self.train_data[indices][..., :longest]
+        if self._sharded():
+            indices = self.dist.shard(indices)
+            state = None if state is None else self.dist.shard(state)
+        elif self.dist is not None:
+            longest = int(self.dist.all_reduce(torch.tensor(longest), "max"))
+        if self.train_data is not None:
+            self._batch = self.train_data[indices][..., :longest]
+        else:
+            flat = self._train_set.episodes(indices.flatten().cpu(), length=longest)
+            self._batch = flat.reshape(*indices.shape, longest).to(self.train_lengths.device)
         self._t0, self._state = t0, state
 
     def _update(self) -> TensorDictBase:
         self.model.train()
         chunk = self._next_chunk()
         t = time.perf_counter()
-        losses = self.loss(chunk)
-        loss = total_loss(losses)
-        if not bool(torch.isfinite(loss)):
+        losses = self.loss(chunk) if self._ddp is None else self._ddp(chunk)
+        loss = whole = total_loss(losses)
+        if self._ddp is not None:
+            # the terms are this rank's shares of the whole batch's, except the log-variance bound
+            # (weights only), which every rank holds whole; DDP averages the ranks' gradients
+            penalty = losses.get("loss_logvar_bound")
+            whole = self.dist.all_reduce(loss.detach() - penalty.detach()) + penalty.detach()
+            loss = self.dist.world_size * (loss - penalty) + penalty
+        if not bool(torch.isfinite(whole)):
             raise FloatingPointError(
-                f"training diverged at update {self.updates + 1}: the loss is {loss.item()} "
+                f"training diverged at update {self.updates + 1}: the loss is {whole.item()} "
                 f"(lr {self.config.lr}); nothing non-finite was saved; lower the learning rate or "
                 "check the data for extreme values"
             )
@@ -206,6 +291,15 @@ class WorldModelTrainer:
         self.updates += 1
         return losses
 
+    def _whole_batch_losses(self, losses: TensorDictBase) -> TensorDict:
+        """The whole batch's scalar losses, summed from every rank's shares (for logging)."""
+        names = [k for k, v in losses.items() if isinstance(v, torch.Tensor) and v.ndim == 0]
+        summed = self.dist.all_reduce(torch.stack([losses.get(k).detach().float() for k in names]))
+        out = TensorDict(dict(zip(names, summed)), [])
+        if "loss_logvar_bound" in names:  # every rank holds it whole
+            out.set("loss_logvar_bound", out.get("loss_logvar_bound") / self.dist.world_size)
+        return out
+
     @torch.no_grad()
     def holdout_error(self, batch_size: int = 64) -> float:
         """Masked dynamics MSE on the holdout episodes (normalised units), dropout off; for an
@@ -215,26 +309,47 @@ class WorldModelTrainer:
     @torch.no_grad()
     def member_holdout_errors(self, batch_size: int = 64) -> torch.Tensor:
         """Each member's masked holdout dynamics MSE, float64 ``[K]`` (every member sees every
-        holdout episode)."""
+        holdout episode). Across processes the batches are split over the ranks and the sums
+        all-reduced (every rank must call it)."""
         was_training = self.model.training
         self.model.eval()
         K = self.model.ensemble_size
         err, count = torch.zeros(K, dtype=torch.float64), 0.0
-        for i in range(0, self.holdout_data.shape[0], batch_size):
-            batch = self.holdout_data[i:i + batch_size]
+        starts = range(0, len(self._holdout_lengths), batch_size)
+        if self.dist is not None:
+            starts = starts[self.dist.rank::self.dist.world_size]
+        for i in starts:
+            batch = self._holdout_batch(i, batch_size)
             out = self.loss(batch if K == 1 else batch.expand(K, *batch.shape))
             n = float(batch.get(MASK).sum())
             err += out["member_dynamics_mse"].double().cpu() * n
             count += n
         self.model.train(was_training)
+        if self.dist is not None:
+            total = self.dist.all_reduce(torch.cat([err, torch.tensor([count], dtype=torch.float64)]))
+            err, count = total[:-1], float(total[-1])
         return err / max(count, 1.0)
+
+    def _holdout_batch(self, start: int, size: int) -> TensorDictBase:
+        """Holdout episodes ``start:start + size``, padded to the longest holdout episode."""
+        if self.holdout_data is not None:
+            return self.holdout_data[start:start + size]
+        stop = min(start + size, len(self._holdout_lengths))
+        batch = self._holdout_set.episodes(torch.arange(start, stop), length=int(self._holdout_lengths.max()))
+        return batch.to(self.train_lengths.device)
+
+    def _holdout_episodes(self) -> TensorDictBase:
+        """Every holdout episode, padded (a memory-mapped dataset's are gathered for the call)."""
+        if self.holdout_data is not None:
+            return self.holdout_data
+        return self._holdout_set.episodes().to(self.train_lengths.device)
 
     def _evaluate(self) -> bool:
         """Score the holdout; keep each member's best weights; True when patience is exhausted."""
         t = time.perf_counter()
         mse = self.member_holdout_errors()
         metric = self.config.selection_metric
-        scores = mse if metric == "dynamics_mse" else replay_errors(self.model, self.holdout_data)[metric]
+        scores = mse if metric == "dynamics_mse" else replay_errors(self.model, self._holdout_episodes())[metric]
         score = float(scores.mean())
         self.time_in_eval += time.perf_counter() - t
         if not math.isfinite(score):
@@ -256,7 +371,7 @@ class WorldModelTrainer:
             self.member_scores = torch.where(improved, scores, self.member_scores)
             self.best_score = float(self.member_scores.mean())
             self.bad_evals = 0
-            if self.out_dir is not None:
+            if self.out_dir is not None and self._is_main():
                 self.model.save(self.out_dir / "best.pt", state_dict=self.best_state)
         else:
             self.bad_evals += 1
@@ -283,7 +398,7 @@ class WorldModelTrainer:
 
     # ------------------------------------------------------------------ logging
     def _open_logger(self):
-        if self.logger is not None or self.config.logger is None:
+        if self.logger is not None or self.config.logger is None or not self._is_main():
             return
         if isinstance(self.config.logger, Logger):
             self.logger = self.config.logger
@@ -335,7 +450,25 @@ class WorldModelTrainer:
             "t0": self._t0,
             "encoder_state": None if state is None else state.cpu().to_dict(),
             "data_fingerprint": self.data_fingerprint,
-        }
+        } | ({} if self.dist is None else self._distributed_state(state))
+
+    def _distributed_state(self, state) -> dict:
+        """Every rank's random streams and batch (collective): rank 0's checkpoint holds them all.
+
+        With shard sampling, the top-level entries are the whole batch's (its indices, and the
+        ranks' encoder states put back in order), as a single process would write them.
+        """
+        d = self.dist
+        batch = self._batch_indices if self._batch is not None else None
+        ranks = d.all_gather_object({
+            "torch_rng": torch.get_rng_state(), "sampler_rng": self.generator.get_state(),
+            "batch_indices": batch, "encoder_state": None if state is None else state.cpu().to_dict(),
+        })
+        extra = {"distributed": {"world_size": d.world_size, "sampling": self.config.distributed_sampling,
+                                 "ranks": ranks}}
+        if self._sharded() and state is not None:
+            extra["encoder_state"] = _unshard([r["encoder_state"] for r in ranks], self._batch_indices.ndim - 1)
+        return extra
 
     def save_checkpoint(self, path: str | os.PathLike | None = None) -> Path | None:
         """Write everything needed to resume, atomically; default ``out_dir/last.pt``."""
@@ -344,21 +477,34 @@ class WorldModelTrainer:
                 return None
             path = self.out_dir / "last.pt"
         self.model.check_finite(f"update {self.updates}")
-        return atomic_torch_save(self.state_dict(), path)
+        state = self.state_dict()
+        if self.dist is None:
+            return atomic_torch_save(state, path)
+        written = atomic_torch_save(state, path) if self.dist.is_main else Path(path)
+        self.dist.barrier()  # the file is complete before any rank goes on (or reads it)
+        return written
 
     @classmethod
-    def resume(cls, path: str | os.PathLike, dataset, out_dir=None, **config_overrides) -> WorldModelTrainer:
+    def resume(cls, path: str | os.PathLike, dataset, out_dir=None, distributed=None,
+               **config_overrides) -> WorldModelTrainer:
         """Rebuild a trainer from :meth:`save_checkpoint` and continue where it stopped.
 
         ``config_overrides`` may raise ``max_updates`` or change logging; the data must be the
-        same dataset the run started with.
+        same dataset the run started with (in memory or memory-mapped: the fingerprint is the
+        same). Across processes every rank reads the checkpoint (``distributed`` as in the
+        constructor): a run with shard sampling resumes with any number of processes (one
+        included), a run with independent sampling with as many as wrote it.
         """
         payload = read_checkpoint(path)
         if payload.get("format") != TRAINER_FORMAT:
             raise ValueError(f"{path} is not a torchrl-pcm trainer checkpoint (format {payload.get('format')!r})")
         model = PolicyConditionedWorldModel.from_checkpoint_dict(payload["model"], source=str(path))
+        distributed = _context(distributed)
+        if distributed is not None:
+            model.to(distributed.device)
         config = TrainingConfig(**{**payload["trainer_config"], **config_overrides})
-        trainer = cls(model, dataset, config, out_dir=out_dir if out_dir is not None else Path(path).parent)
+        trainer = cls(model, dataset, config, out_dir=out_dir if out_dir is not None else Path(path).parent,
+                      distributed=distributed)
         if trainer.data_fingerprint != payload["data_fingerprint"]:
             raise ValueError(
                 f"{path} was trained on a different dataset (content fingerprint "
@@ -378,12 +524,36 @@ class WorldModelTrainer:
         trainer.history = list(payload["history"])
         torch.set_rng_state(payload["torch_rng"])
         trainer.generator.set_state(payload["sampler_rng"])
-        if payload["batch_indices"] is not None:
-            idx = payload["batch_indices"]
-            enc = payload["encoder_state"]
+        idx, enc = payload["batch_indices"], payload["encoder_state"]
+        if trainer.dist is not None or "distributed" in payload:
+            idx, enc = trainer._restore_rank(payload, path)
+        if idx is not None:
             trainer._set_batch(idx, payload["t0"],
                                None if enc is None else TensorDict(enc, batch_size=list(idx.shape)))
         return trainer
+
+    def _restore_rank(self, payload: dict, path) -> tuple:
+        """This rank's random streams and batch from a checkpoint; returns ``(indices, encoder state)``."""
+        saved = payload.get("distributed") or {"world_size": 1, "sampling": "shard", "ranks": None}
+        world, rank = (1, 0) if self.dist is None else (self.dist.world_size, self.dist.rank)
+        sampling = self.config.distributed_sampling
+        if (saved["world_size"] > 1 and saved["sampling"] == "independent") or (world > 1 and sampling == "independent"):
+            if (saved["world_size"], saved["sampling"]) != (world, sampling):
+                raise ValueError(
+                    f"{path} was written by {saved['world_size']} process(es) with "
+                    f"distributed_sampling={saved['sampling']!r}; with independent sampling a run "
+                    f"resumes only as it ran (here: {world} process(es), {sampling!r}): use "
+                    f"torchrun --nproc_per_node {saved['world_size']}, or shard sampling")
+            mine = saved["ranks"][rank]
+            torch.set_rng_state(mine["torch_rng"])
+            self.generator.set_state(mine["sampler_rng"])
+            return mine["batch_indices"], mine["encoder_state"]
+        # the whole batch's state (shard sampling, or one process): any number of ranks continues it
+        if saved["ranks"] is not None and rank < len(saved["ranks"]):
+            torch.set_rng_state(saved["ranks"][rank]["torch_rng"])
+        elif rank > 0:
+            torch.manual_seed(rank_seed(self.config.seed + self.updates, rank))
+        return payload["batch_indices"], payload["encoder_state"]
 
 
 def _upgrade_optimizer_state(optimizer: torch.optim.Optimizer) -> None:
@@ -424,6 +594,9 @@ def as_dataset(data):
 def data_fingerprint(dataset) -> str:
     """SHA-256 of a dataset's transitions (every tensor, in key order): resume checks it.
 
+    A memory-mapped dataset is hashed block by block from its files, to the same digest as the
+    same data in memory.
+
     Examples:
         >>> from torchrl_pcm.data import TrajectoryDataset, collect
         >>> from torchrl_pcm.policies import ZeroPolicy
@@ -433,13 +606,33 @@ def data_fingerprint(dataset) -> str:
         (False, 64)
     """
     h = hashlib.sha256()
-    data = dataset.data
-    for key in sorted(data.keys(True, True), key=str):
-        value = data.get(key)
-        if isinstance(value, torch.Tensor):
-            h.update(str(key).encode())
-            h.update(value.detach().cpu().contiguous().numpy().tobytes())
+    for key in sorted(dataset._field_keys(), key=str):
+        h.update(str(key).encode())
+        for block in dataset._field_blocks(key):
+            h.update(block.detach().cpu().contiguous().numpy().tobytes())
     return h.hexdigest()
+
+
+def _context(distributed):
+    if distributed is None or distributed is False:
+        return None
+    if distributed is True:
+        return init_distributed()
+    return distributed
+
+
+def _unshard(parts: list, dim: int):
+    """One tensor (or nested dict of them) from every rank's share along ``dim`` (rank ``r``
+    holds positions ``r, r + W, ...``), in the whole batch's order."""
+    if isinstance(parts[0], dict):
+        return {k: _unshard([p[k] for p in parts], dim) for k in parts[0]}
+    total = sum(p.shape[dim] for p in parts)
+    shape = list(parts[0].shape)
+    shape[dim] = total
+    out = parts[0].new_empty(shape)
+    for rank, part in enumerate(parts):
+        out.index_copy_(dim, torch.arange(rank, total, len(parts)), part)
+    return out
 
 
 @contextlib.contextmanager
