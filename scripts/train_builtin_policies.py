@@ -9,7 +9,9 @@ zero bias and a ``clip`` activation, plus ``obs_norm``), so that
 deterministic policy (10 episodes, horizon 1000, reset seeds 10_000..10_009) and the results are
 written to ``README.md`` in the output directory.
 
-Everything is seeded; the run is single-threaded numpy (a few minutes on one CPU core).
+Everything is seeded; the run is single-threaded numpy (a few minutes on one CPU core). The
+algorithm is :class:`torchrl_pcm.data.replay_run.ARS`, the one that
+``torchrl_pcm.data.replay_run.collect_training_run`` records as a dataset.
 
 Usage::
 
@@ -27,69 +29,10 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
+from torchrl_pcm.data.replay_run import ARS, OBS_CLIP, OBS_EPS, linear_episode, linear_normaliser
+
 FORMAT = "mlp-policy/1"
-OBS_EPS = 1e-8
-OBS_CLIP = 1000.0
 EVAL_SEED0 = 10_000
-
-
-class RunningStat:
-    """Running mean / variance of observations (parallel Welford update, float64)."""
-
-    def __init__(self, dim: int):
-        self.n = 0
-        self.mean = np.zeros(dim)
-        self.m2 = np.zeros(dim)
-
-    def update(self, batch: np.ndarray) -> None:
-        if len(batch) == 0:
-            return
-        n_b = len(batch)
-        mean_b = batch.mean(0)
-        m2_b = ((batch - mean_b) ** 2).sum(0)
-        n = self.n + n_b
-        delta = mean_b - self.mean
-        self.mean = self.mean + delta * n_b / n
-        self.m2 = self.m2 + m2_b + delta**2 * self.n * n_b / n
-        self.n = n
-
-    @property
-    def var(self) -> np.ndarray:
-        if self.n < 2:
-            return np.ones_like(self.mean)
-        return self.m2 / self.n
-
-
-def normaliser(mean: np.ndarray, var: np.ndarray):
-    """The ``mlp-policy/1`` observation normalisation with float32 statistics."""
-    mean = mean.astype(np.float32)
-    scale = (1.0 / np.sqrt(var.astype(np.float32) + np.float32(OBS_EPS))).astype(np.float32)
-
-    def f(x):
-        return np.clip((x.astype(np.float32) - mean) * scale, -OBS_CLIP, OBS_CLIP)
-
-    return f
-
-
-def rollout(env, weight, norm, seed, horizon, alive_bonus=0.0, record=None, gamma=0.995):
-    """One episode; returns (return minus alive bonus per step, undiscounted, discounted, length)."""
-    obs, _ = env.reset(seed=int(seed))
-    total = shaped = disc = 0.0
-    g = 1.0
-    steps = 0
-    for _ in range(horizon):
-        if record is not None:
-            record.append(obs)
-        action = np.clip(weight @ norm(obs), -1.0, 1.0)
-        obs, reward, terminated, truncated, _ = env.step(action)
-        total += reward
-        shaped += reward - alive_bonus
-        disc += g * reward
-        g *= gamma
-        steps += 1
-        if terminated or truncated:
-            break
-    return shaped, total, disc, steps
 
 
 def save_snapshot(out: Path, name: str, env_id: str, weight, mean, var, info: dict) -> None:
@@ -118,13 +61,13 @@ def save_snapshot(out: Path, name: str, env_id: str, weight, mean, var, info: di
 
 
 def evaluate(env, weight, mean, var, episodes, horizon, gamma):
-    norm = normaliser(mean, var)
+    norm = linear_normaliser(mean, var)
     und, disc, lens = [], [], []
     for i in range(episodes):
-        _, total, d, steps = rollout(env, weight.astype(np.float32), norm, EVAL_SEED0 + i, horizon, gamma=gamma)
-        und.append(total)
-        disc.append(d)
-        lens.append(steps)
+        ep = linear_episode(env, weight.astype(np.float32), norm, EVAL_SEED0 + i, horizon, gamma=gamma)
+        und.append(ep.total_return)
+        disc.append(ep.discounted_return)
+        lens.append(ep.length)
     return np.array(und), np.array(disc), np.array(lens)
 
 
@@ -153,43 +96,24 @@ def main(argv=None) -> None:
     env = gym.make(args.env)
     obs_dim = env.observation_space.shape[0]
     act_dim = env.action_space.shape[0]
-    rng = np.random.default_rng(args.seed)
-    weight = np.zeros((act_dim, obs_dim))
-    stat = RunningStat(obs_dim)
+    ars = ARS(obs_dim, act_dim, directions=args.directions, top=args.top, step_size=args.step_size,
+              noise=args.noise, alive_bonus=args.alive_bonus, seed=args.seed)
     t0 = time.time()
     saved = []
-    total_episodes = total_steps = 0
     for it in range(max(snapshots) + 1):
         if it in snapshots:
             name = f"{args.prefix}_{it:03d}"
-            info = {"algorithm": "ARS V2-t", "iteration": it, "episodes": total_episodes,
-                    "env_steps": total_steps, "seed": args.seed}
-            save_snapshot(out, name, args.env, weight, stat.mean, stat.var, info)
-            saved.append((name, it, total_episodes, weight.copy(), stat.mean.copy(), stat.var.copy()))
-            print(f"[{time.time() - t0:7.1f}s] saved {name} (iteration {it}, {total_episodes} episodes)", flush=True)
+            info = {"algorithm": "ARS V2-t", "iteration": it, "episodes": ars.episodes,
+                    "env_steps": ars.env_steps, "seed": args.seed}
+            save_snapshot(out, name, args.env, ars.weight, ars.obs_mean, ars.obs_var, info)
+            saved.append((name, it, ars.episodes, ars.weight.copy(), ars.obs_mean.copy(), ars.obs_var.copy()))
+            print(f"[{time.time() - t0:7.1f}s] saved {name} (iteration {it}, {ars.episodes} episodes)", flush=True)
         if it == max(snapshots):
             break
-        norm = normaliser(stat.mean, stat.var)
-        deltas = rng.standard_normal((args.directions, act_dim, obs_dim))
-        seeds = rng.integers(0, 2**31 - 1, size=args.directions)
-        visited: list[np.ndarray] = []
-        r_plus = np.empty(args.directions)
-        r_minus = np.empty(args.directions)
-        for k in range(args.directions):
-            for sign, store in ((1.0, r_plus), (-1.0, r_minus)):
-                shaped, _, _, steps = rollout(env, weight + sign * args.noise * deltas[k], norm,
-                                              seeds[k], args.horizon, args.alive_bonus, visited)
-                store[k] = shaped
-                total_steps += steps
-                total_episodes += 1
-        best = np.argsort(-np.maximum(r_plus, r_minus))[: args.top]
-        sigma_r = np.concatenate([r_plus[best], r_minus[best]]).std()
-        step = np.tensordot(r_plus[best] - r_minus[best], deltas[best], axes=1)
-        weight = weight + args.step_size / (args.top * max(sigma_r, 1e-8)) * step
-        stat.update(np.asarray(visited))
+        rollouts = ars.iterate(env, args.horizon)
         if it % 10 == 0:
-            print(f"[{time.time() - t0:7.1f}s] it {it:4d} mean shaped return {np.mean([r_plus, r_minus]):8.1f}",
-                  flush=True)
+            print(f"[{time.time() - t0:7.1f}s] it {it:4d} mean shaped return "
+                  f"{np.mean([r['shaped_return'] for r in rollouts]):8.1f}", flush=True)
 
     rows = []
     for name, it, eps, w, mean, var in saved:
@@ -208,7 +132,9 @@ def main(argv=None) -> None:
         "",
         "```",
         f"python scripts/train_builtin_policies.py --env {args.env} --prefix {args.prefix} "
-        f"--iterations {','.join(map(str, snapshots))} --seed {args.seed} --out {args.out}",
+        f"--iterations {','.join(map(str, snapshots))} --directions {args.directions} --top {args.top} "
+        f"--step-size {args.step_size} --noise {args.noise} --alive-bonus {args.alive_bonus} "
+        f"--horizon {args.horizon} --seed {args.seed} --out {args.out}",
         "```",
         "",
         f"Training settings: N={args.directions} directions, b={args.top}, alpha={args.step_size}, "

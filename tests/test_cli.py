@@ -72,6 +72,24 @@ def test_collect_then_train_pcm_and_pam(dataset_dir, tmp_path):
         assert (tmp_path / f"model{len(flag)}" / "last.pt").exists()
 
 
+def test_collect_replay_writes_a_loadable_dataset(tmp_path, capsys):
+    from torchrl_pcm.data import TrajectoryDataset
+
+    out = tmp_path / "replay"
+    args = ["collect-replay", "--env", "Swimmer-v5", "--iterations", "2", "--directions", "2", "--max-steps", "30",
+            "--record-every", "2", "--seed", "1", "--out", str(out), "--quiet"]
+    assert main(args) == 0
+    assert "(4 policies) saved to" in capsys.readouterr().out
+    ds = TrajectoryDataset.load(out)
+    assert ds.num_episodes == 4 and ds.info.source == "training_run" and ds.info.env_id == "Swimmer-v5"
+    assert ds.policy_names == ["ars_000_0+", "ars_000_0-", "ars_000_1+", "ars_000_1-"]
+    assert ds.info.extra["record_every"] == 2 and ds.info.extra["settings"]["top"] == 1
+    assert main(args) == 2  # a non-empty --out without --overwrite: refused before any work
+    assert "--overwrite" in capsys.readouterr().err
+    assert main(args + ["--overwrite", "--top", "3"]) == 2  # top > directions: one line
+    assert "top <= directions" in capsys.readouterr().err
+
+
 def test_train_resume_continues_the_run(dataset_dir, tmp_path):
     out = tmp_path / "m.pt"
     assert main(["train", "--data", str(dataset_dir), "--out", str(out), *TINY_TRAIN]) == 0

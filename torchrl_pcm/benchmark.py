@@ -39,6 +39,7 @@ from torchrl_pcm.benchmark_presets import make_policies as make_policies
 from torchrl_pcm.benchmark_presets import preset as preset
 from torchrl_pcm.benchmark_presets import resolve_spec as resolve_spec
 from torchrl_pcm.data import TrajectoryDataset, collect
+from torchrl_pcm.data.replay_run import collect_training_run, is_replay_spec, parse_replay_spec
 from torchrl_pcm.evaluation.results import ValueEstimate
 from torchrl_pcm.evaluation.returns import discounted_return
 from torchrl_pcm.evaluation.true_value import true_value
@@ -59,7 +60,12 @@ class BenchmarkConfig:
 
     Args:
         env_id: gymnasium task.
-        behaviour: policy specs that collect the dataset.
+        behaviour: policy specs that collect the dataset, or one training-run spec
+            ``replay:ars[,KEY=VALUE...]`` alone (:func:`~torchrl_pcm.data.replay_run.parse_replay_spec`):
+            the dataset is then every rollout of an ARS run on ``env_id``
+            (:func:`~torchrl_pcm.data.replay_run.collect_training_run` with seed ``data_seed``
+            and step limit ``max_steps``; ``episodes_per_policy`` is not used), like D4RL's
+            medium-replay sets.
         targets: held-out policy specs to evaluate (none may also be a behaviour policy).
         policy_dir: directory where bare spec sources (``ppo``) are looked up as ``NAME.json``.
         episodes_per_policy, max_steps, data_seed: the dataset (``max_steps``: the step limit of
@@ -142,6 +148,11 @@ class BenchmarkConfig:
         if not self.seeds:
             raise ValueError("seeds must list at least one seed")
         self.behaviour, self.targets = tuple(self.behaviour), tuple(self.targets)
+        if any(is_replay_spec(s) for s in self.behaviour):
+            if len(self.behaviour) != 1:
+                raise ValueError(f"a training-run spec (replay:...) must be the only behaviour spec, got "
+                                 f"{list(self.behaviour)}")
+            parse_replay_spec(self.behaviour[0])  # a bad spec fails here, before any work
         self.seeds, self.methods = tuple(self.seeds), tuple(self.methods)
         self.fqe_hidden = tuple(self.fqe_hidden)
 
@@ -187,15 +198,28 @@ def _settings(c: BenchmarkConfig, keys, **extra) -> dict:
     return json.loads(json.dumps({**{k: getattr(c, k) for k in keys}, **extra}, default=list))
 
 
+def _replay_run(c: BenchmarkConfig) -> dict | None:
+    """The keyword arguments of the training run that makes the data, when ``behaviour`` names one."""
+    if not is_replay_spec(c.behaviour[0]):
+        return None
+    return parse_replay_spec(c.behaviour[0], c.env_id)  # every setting filled in: they key the data
+
+
 def _load_or_collect(c: BenchmarkConfig, out: Path, behaviour: dict, log) -> TrajectoryDataset:
-    want = _settings(c, _DATA_KEYS)
+    run = _replay_run(c)
+    # a run's resolved settings join the key only when there is a run: older runs' keys stay valid
+    want = _settings(c, _DATA_KEYS, **({"training_run": run} if run else {}))
     for base in ([Path(c.reuse_dir)] if c.reuse_dir else []) + [out]:
         manifest = base / "data_settings.json"
         if manifest.is_file() and json.loads(manifest.read_text()) == want:
             log(f"reusing dataset from {base / 'data'}")
             return TrajectoryDataset.load(base / "data")
-    dataset = TrajectoryDataset(collect(c.env_id, behaviour, num_episodes=c.episodes_per_policy,
-                                        max_steps=c.max_steps, seed=c.data_seed, progress=c.progress))
+    if run:
+        data = collect_training_run(c.env_id, **run, seed=c.data_seed, max_steps=c.max_steps, progress=c.progress)
+    else:
+        data = collect(c.env_id, behaviour, num_episodes=c.episodes_per_policy, max_steps=c.max_steps,
+                       seed=c.data_seed, progress=c.progress)
+    dataset = TrajectoryDataset(data)
     dataset.save(out / "data", overwrite=True)
     write_json(out / "data_settings.json", want)
     return dataset
@@ -355,7 +379,7 @@ def run_benchmark(c: BenchmarkConfig, log: Callable[[str], None] | None = None) 
             require_d3rlpy()
         except ImportError as err:
             raise ImportError(f"{err}; or leave FQE out: methods=('PCM', 'PAM') / --methods PCM PAM") from err
-    behaviour = make_policies(c.behaviour, c.env_id, c.policy_dir)
+    behaviour = make_policies([s for s in c.behaviour if not is_replay_spec(s)], c.env_id, c.policy_dir)
     targets = make_policies(c.targets, c.env_id, c.policy_dir)
     overlap = set(behaviour) & set(targets)
     if overlap:

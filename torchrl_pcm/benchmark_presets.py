@@ -31,6 +31,13 @@ _HOPPER_ARS = dict(
              "builtin:hopper_ars_100+eps=0.2"),
 )
 
+# held-out zoo policies (ppo, a2c_best) and unseen perturbations: the targets of the zoo presets,
+# and of the replay presets (their data is an ARS run: no zoo policy is in it)
+_HOPPER_ZOO_TARGETS = ("ppo", "a2c_best", "ppo+gauss=0.3", "ppo+eps=0.5", "sac+gauss=0.2",
+                       "trpo+eps=0.3", "trpo+gauss=0.3", "a2c+eps=0.5")
+_HALFCHEETAH_ZOO_TARGETS = ("ppo", "a2c_best", "ppo+gauss=0.3", "ppo+eps=0.5", "sac+gauss=0.2",
+                            "sac+eps=0.3", "trpo+eps=0.5", "a2c+gauss=0.3")
+
 #: name -> BenchmarkConfig settings; ``{zoo}`` in ``policy_dir`` is the shared zoo
 #: (``$TORCHRL_PCM_ZOO``, else ``../shared/zoo`` beside the repository).
 PRESETS: dict[str, dict] = {
@@ -51,14 +58,23 @@ PRESETS: dict[str, dict] = {
     "hopper-zoo": dict(
         env_id="Hopper-v5", policy_dir="{zoo}/Hopper-v5",
         behaviour=("a2c", "a2c+gauss=0.3", "sac", "sac+eps=0.5", "trpo", "trpo+gauss=0.6", "random"),
-        targets=("ppo", "a2c_best", "ppo+gauss=0.3", "ppo+eps=0.5", "sac+gauss=0.2",
-                 "trpo+eps=0.3", "trpo+gauss=0.3", "a2c+eps=0.5"),
+        targets=_HOPPER_ZOO_TARGETS,
     ),
     "halfcheetah-zoo": dict(
         env_id="HalfCheetah-v5", policy_dir="{zoo}/HalfCheetah-v5",
         behaviour=("trpo", "trpo+gauss=0.5", "a2c", "a2c+eps=0.4", "sac", "sac+gauss=0.6", "random"),
-        targets=("ppo", "a2c_best", "ppo+gauss=0.3", "ppo+eps=0.5", "sac+gauss=0.2",
-                 "sac+eps=0.3", "trpo+eps=0.5", "a2c+gauss=0.3"),
+        targets=_HALFCHEETAH_ZOO_TARGETS,
+    ),
+    # data like D4RL's medium-replay: every rollout of one ARS training run (2560 Hopper episodes
+    # of rising quality, about 330k transitions; HalfCheetah: every other iteration's 16
+    # episodes, 320k transitions), about a minute of collection on one core each
+    "hopper-replay": dict(
+        env_id="Hopper-v5", policy_dir="{zoo}/Hopper-v5",
+        behaviour=("replay:ars,iterations=160",), targets=_HOPPER_ZOO_TARGETS,
+    ),
+    "halfcheetah-replay": dict(
+        env_id="HalfCheetah-v5", policy_dir="{zoo}/HalfCheetah-v5",
+        behaviour=("replay:ars,iterations=40,record_every=2",), targets=_HALFCHEETAH_ZOO_TARGETS,
     ),
 }
 
@@ -75,7 +91,10 @@ def preset(name: str, **overrides) -> BenchmarkConfig:
     sizes, 3000 updates). ``hopper-builtin`` / ``halfcheetah-builtin``: the package's ARS
     ladders, three seeds, CPU-sized models. ``hopper-zoo`` / ``halfcheetah-zoo``: the shared
     zoo's policies, their perturbations and a random policy; targets are the held-out zoo
-    policies (``ppo``, ``a2c_best``) and unseen perturbations.
+    policies (``ppo``, ``a2c_best``) and unseen perturbations. ``hopper-replay`` /
+    ``halfcheetah-replay``: the zoo presets' targets, with data like D4RL's medium-replay sets:
+    every rollout of one ARS training run (behaviour spec ``replay:ars,...``, see
+    :func:`~torchrl_pcm.data.replay_run.collect_training_run`).
 
     Examples:
         >>> preset("hopper-builtin").targets[0]

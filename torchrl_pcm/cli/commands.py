@@ -143,6 +143,20 @@ def cmd_collect(args) -> None:
     print(f"{dataset!r} saved to {out}")
 
 
+def cmd_collect_replay(args) -> None:
+    from torchrl_pcm.data import TrajectoryDataset
+    from torchrl_pcm.data.replay_run import collect_training_run
+
+    _check_output_dir(args.out, "--out", args.overwrite)
+    data = collect_training_run(args.env, iterations=args.iterations, directions=args.directions, seed=args.seed,
+                                max_steps=args.max_steps, record_every=args.record_every, top=args.top,
+                                step_size=args.step_size, noise=args.noise, alive_bonus=args.alive_bonus,
+                                progress=not args.quiet)
+    dataset = TrajectoryDataset(data)
+    out = dataset.save(args.out, overwrite=args.overwrite)
+    print(f"{dataset!r} ({len(dataset.policy_names)} policies) saved to {out}")
+
+
 def cmd_true_value(args) -> None:
     from torchrl_pcm.evaluation.true_value import true_value
 

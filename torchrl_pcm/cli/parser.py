@@ -7,6 +7,7 @@ import argparse
 from torchrl_pcm.cli.commands import (
     cmd_benchmark,
     cmd_collect,
+    cmd_collect_replay,
     cmd_evaluate,
     cmd_mpc,
     cmd_quickstart,
@@ -141,6 +142,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=_positive_int, default=10, help="episodes per policy")
     p.add_argument("--max-steps", type=_positive_int, default=1000, help="step limit per episode")
     p.add_argument("--seed", type=int, default=0, help="base reset seed")
+    p.add_argument("--out", required=True, help="dataset directory to create")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing dataset directory")
+
+    p = add("collect-replay", cmd_collect_replay,
+            "Record every rollout of an ARS policy-training run as a dataset (many policies of rising "
+            "quality, like D4RL's medium-replay sets).")
+    p.add_argument("--env", required=True, help="gymnasium id, e.g. Hopper-v5")
+    p.add_argument("--iterations", type=_positive_int, default=40, help="ARS iterations (2 x --directions episodes each)")
+    p.add_argument("--directions", type=_positive_int, default=8, help="ARS directions per iteration")
+    p.add_argument("--top", type=_positive_int, default=None,
+                   help="best directions per update (default half of --directions)")
+    p.add_argument("--step-size", type=float, default=None, help="ARS step size (default: the task's)")
+    p.add_argument("--noise", type=float, default=None, help="exploration noise (default: the task's)")
+    p.add_argument("--alive-bonus", type=float, default=None,
+                   help="subtracted from each training reward, not from the data's (default: the task's)")
+    p.add_argument("--record-every", type=_positive_int, default=1,
+                   help="record the rollouts of every K-th iteration")
+    p.add_argument("--max-steps", type=_positive_int, default=1000, help="step limit per episode")
+    p.add_argument("--seed", type=int, default=0, help="seed of the run")
     p.add_argument("--out", required=True, help="dataset directory to create")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset directory")
 

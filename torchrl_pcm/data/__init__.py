@@ -1,5 +1,6 @@
-"""Data: collecting transitions from real envs, and TrajectoryDataset (validation, episodes,
-format adapters, storage), in memory or memory-mapped for data larger than RAM.
+"""Data: collecting transitions from real envs (from given policies, or every rollout of a
+policy-training run), and TrajectoryDataset (validation, episodes, format adapters, storage),
+in memory or memory-mapped for data larger than RAM.
 
 Real-env factories live in :mod:`torchrl_pcm.envs.factory` and ground-truth values in
 :mod:`torchrl_pcm.evaluation.true_value`; this package never imports ``torchrl_pcm.evaluation``.
@@ -18,6 +19,7 @@ from torchrl_pcm.data.dataset import (
 )
 from torchrl_pcm.data.info import DatasetInfo
 from torchrl_pcm.data.memmap import MemmapTrajectoryDataset
+from torchrl_pcm.data.replay_run import collect_training_run
 from torchrl_pcm.data.storage import DatasetWriter
 
 __all__ = [
@@ -32,6 +34,7 @@ __all__ = [
     "TrajectoryDataset",
     "collect",
     "collect_seeds",
+    "collect_training_run",
 ]
 
 # Moved elsewhere; still importable from here for one release (resolved lazily, so that

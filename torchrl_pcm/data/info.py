@@ -25,8 +25,8 @@ class DatasetInfo:
             :func:`~torchrl_pcm.data.collect`.
         max_steps: the step limit used when collecting, if known.
         seed: the base seed of the collection, if known.
-        source: where the data came from (``"collect"``, ``"tensordict"``, ``"replay_buffer"``,
-            ``"d4rl"``, ``"minari"``).
+        source: where the data came from (``"collect"``, ``"training_run"``, ``"tensordict"``,
+            ``"replay_buffer"``, ``"d4rl"``, ``"minari"``).
         extra: free-form JSON-serialisable details.
 
     Examples:
