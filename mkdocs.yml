@@ -24,6 +24,7 @@ nav:
   - Reliability: reliability.md
   - API reference: api.md
   - Benchmarks: benchmarks.md
+  - Scaling out: scaling.md
 
 exclude_docs: |
   _hooks/

@@ -219,16 +219,33 @@ def cmd_train(args) -> None:
           f"{trainer.best_score:.5f}; saved to {args.out} (checkpoints and logs in {run_dir})")
 
 
-def _model_and_policies(args):
+def _model_and_env(args):
     from torchrl_pcm.envs.factory import check_model_matches_env
     from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
+    if args.workers is not None and not args.ray:
+        raise ValueError("--workers needs --ray local|ADDRESS (the policies run on Ray workers)")
     model = PolicyConditionedWorldModel.load(args.model)
     env_id = args.env or model.env_id
     if env_id is None:
         raise ValueError(f"{args.model} does not record its task; pass --env ENV")
     check_model_matches_env(model, env_id, f"model {args.model}")
+    return model, env_id
+
+
+def _model_and_policies(args):
+    model, env_id = _model_and_env(args)
     return model, env_id, _policies(args.policy, env_id, args.policy_factory)
+
+
+def _evaluate_on_ray(args, model, env_id) -> dict:
+    """``--ray``: the workers build the policies from the specs; the caller never loads them."""
+    from torchrl_pcm.distributed import evaluate_distributed
+
+    kwargs = _ope_kwargs(args, model, env_id)
+    del kwargs["env_id"]
+    return evaluate_distributed(model, args.policy, env_id=env_id, workers=args.workers or 2,
+                                address=args.ray, policy_factory=args.policy_factory, **kwargs)
 
 
 def _ope_kwargs(args, model, env_id) -> dict:
@@ -251,23 +268,35 @@ def _ope_kwargs(args, model, env_id) -> dict:
 def cmd_evaluate(args) -> None:
     from torchrl_pcm.evaluation import evaluate
 
-    model, env_id, policies = _model_and_policies(args)
-    results = evaluate(model, policies, **_ope_kwargs(args, model, env_id))
+    if args.ray:
+        results = _evaluate_on_ray(args, *_model_and_env(args))
+    else:
+        model, env_id, policies = _model_and_policies(args)
+        results = evaluate(model, policies, **_ope_kwargs(args, model, env_id))
     _print_values(results)
     _write_json(args.json, {name: r.to_dict() for name, r in results.items()})
+
+
+def _check_true_values(args, true_values, names) -> None:
+    if true_values is not None:
+        missing = sorted(set(names) - set(true_values))
+        if missing:
+            raise ValueError(f"{args.true_values} has no true value for {missing}")
 
 
 def cmd_select(args) -> None:
     from torchrl_pcm.evaluation import select
 
     true_values = _read_true_values(args.true_values) if args.true_values else None
-    model, env_id, policies = _model_and_policies(args)
-    if true_values is not None:
-        missing = sorted(set(policies) - set(true_values))
-        if missing:
-            raise ValueError(f"{args.true_values} has no true value for {missing}")
-    result = select(model, policies, true_values=true_values, rank_by=args.rank_by,
-                    **_ope_kwargs(args, model, env_id))
+    if args.ray:  # the policies' names are known once the workers have built them
+        estimates = _evaluate_on_ray(args, *_model_and_env(args))
+        _check_true_values(args, true_values, estimates)
+        result = select(estimates, true_values=true_values, rank_by=args.rank_by)
+    else:
+        model, env_id, policies = _model_and_policies(args)
+        _check_true_values(args, true_values, policies)
+        result = select(model, policies, true_values=true_values, rank_by=args.rank_by,
+                        **_ope_kwargs(args, model, env_id))
     print(result.table())
     print(f"selected: {result.best}")
     _write_json(args.json, result.to_dict())

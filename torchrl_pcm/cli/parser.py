@@ -214,6 +214,12 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--real-starts", action="store_true",
                        help="start from the real env's reset states instead (needs the simulator)")
         p.add_argument("--json", default=None, help="write the results to this JSON file")
+        p.add_argument("--ray", default=None, metavar="local|ADDRESS",
+                       help="evaluate the policies on Ray workers: 'local' starts Ray on this "
+                            "machine, ADDRESS joins a cluster (auto, HOST:PORT, ray://HOST:10001); "
+                            "needs pip install torchrl-pcm[ray]")
+        p.add_argument("--workers", type=_positive_int, default=None, metavar="N",
+                       help="Ray workers, each loading the model once (default 2; with --ray)")
 
     p = add("evaluate", cmd_evaluate, "Off-policy evaluation: each policy's value inside the model.")
     add_ope(p)

@@ -152,7 +152,12 @@ def evaluate(
         max_steps: maximum steps per rollout (the paper's horizon, 1000).
         gamma: discount.
         seed: seeds the starts, the model's sampling noise and (inside a forked RNG, leaving the
-            global state untouched) stochastic policies.
+            global state untouched) stochastic policies. Both noise streams restart from
+            ``seed`` at each batched rollout, so an estimate does not depend on the batches
+            run before its own; with mean predictions (the default) and policies that draw
+            from their own seeded generators (every spec perturbation), it does not depend on
+            the other policies in the call either, up to float rounding (the CPU's matrix
+            kernels round a row slightly differently at different batch sizes).
         initial_observations: pool of starts (tensor ``[E, obs_dim]`` or a TrajectoryDataset);
             default: the env's ``initial_observations``. Starts are drawn by
             :func:`starting_observations`.
@@ -247,8 +252,13 @@ def evaluate(
                 # seeded perturbations start from their own seed: an estimate never depends on
                 # what ran before it
                 reset_policy_rng(policies[name])
-            torch.manual_seed(seed)
             for chunk in chunks:
+                # every batched rollout restarts the model's noise and torch's global RNG from
+                # seed: an estimate depends on its own batch only, not on the batches before it,
+                # so a shard of whole batches run elsewhere (torchrl_pcm.distributed) gives the
+                # same values
+                torch.manual_seed(seed)
+                base._seed_generators(seed)
                 given = TensorDict({"observation": starts.repeat(len(chunk), 1)}, [len(chunk) * rows],
                                    device=base.device)
                 if K > 1:
