@@ -250,3 +250,19 @@ def test_step_member_sampling_mixes_members_and_keeps_every_encoder_on_the_traje
     assert len(est.returns) == 4 and est.member_values is None
     with pytest.raises(ValueError, match="member_sampling='trajectory'"):
         WorldModelDynamics(env)
+
+
+def test_cem_controller_plans_with_an_ensemble_and_tracks_every_member_on_the_real_history():
+    from torchrl_pcm.planning import CEMController
+
+    model = ensemble()
+    dyn = WorldModelDynamics(model, pessimism=0.5)
+    controller = CEMController(dyn, planning_horizon=3, num_candidates=8, top_k=2, optim_steps=2, seed=0)
+    obs = torch.randn(2, OBS) * 0.3
+    first = controller(TensorDict({"observation": obs}, [2]))["action"]
+    second = controller(TensorDict({"observation": obs + 0.1}, [2]))["action"]
+    assert first.shape == second.shape == (2, ACT)
+    # the real history: each member's encoder advanced once with the executed (s_0, a_0)
+    expected = model.advance(dyn.reset_history(2), obs.unsqueeze(1).expand(2, K, OBS),
+                             first.unsqueeze(1).expand(2, K, ACT), dyn._member_rows(2))
+    torch.testing.assert_close(controller.history["hidden"], expected["hidden"])
