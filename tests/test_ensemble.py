@@ -266,3 +266,18 @@ def test_cem_controller_plans_with_an_ensemble_and_tracks_every_member_on_the_re
     expected = model.advance(dyn.reset_history(2), obs.unsqueeze(1).expand(2, K, OBS),
                              first.unsqueeze(1).expand(2, K, ACT), dyn._member_rows(2))
     torch.testing.assert_close(controller.history["hidden"], expected["hidden"])
+
+
+def test_ensemble_settings_that_cannot_work_are_refused_with_the_way_out():
+    from torchrl_pcm.envs import EncoderStateTracker
+    from torchrl_pcm.training import TrainingConfig, WorldModelTrainer
+
+    model = ensemble()
+    with pytest.raises(ValueError, match=r"tracks one model.*select_members"):
+        EncoderStateTracker(model)
+    data = chunk(6, T=8).exclude("next").update({
+        "next": {"observation": torch.randn(6, 8, OBS), "reward": torch.randn(6, 8, 1),
+                 "done": torch.arange(8).expand(6, 8).unsqueeze(-1) == 7,
+                 "terminated": torch.zeros(6, 8, 1, dtype=torch.bool)}}).reshape(-1).exclude("pcm")
+    with pytest.raises(ValueError, match="num_elites=4 exceeds the model's ensemble_size=3"):
+        WorldModelTrainer(model, data, TrainingConfig(num_elites=4, logger=None, progress=False))
