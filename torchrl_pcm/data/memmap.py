@@ -1,19 +1,23 @@
 """Datasets larger than RAM: a saved dataset read through memory maps, episode by episode.
 
 :class:`MemmapTrajectoryDataset` is what ``TrajectoryDataset.load(directory, mmap=True)``
-returns. It maps the dataset's raw tensor files copy-on-write (``torch.from_file`` with
-``shared=False``, the call under tensordict's ``MemoryMappedTensor``): nothing is read until it
-is indexed, and a write to a loaded tensor never reaches the files. The training loop gathers
-only the episodes of each batch (:meth:`MemmapTrajectoryDataset.episodes`); splits and subsets
-are views that hold episode bounds, not rows. The passes over everything (the hash checks, the
-validation, the statistics, the content fingerprint, :meth:`~MemmapTrajectoryDataset.save`) read
-blocks with ordinary file reads, so they never leave the whole file mapped into the process:
-resident memory stays flat in the size of the data.
+returns. It maps the dataset's raw tensor files copy-on-write (``MAP_PRIVATE``, as
+``torch.from_file(..., shared=False)`` under tensordict's ``MemoryMappedTensor`` would): nothing
+is read until it is indexed, and a write to a loaded tensor never reaches the files. The
+training loop gathers only the episodes of each batch (:meth:`MemmapTrajectoryDataset.episodes`)
+and then releases the mapped pages it touched (``madvise(MADV_DONTNEED)``: the kernel maps
+pages around every fault, so an epoch of scattered episodes would otherwise leave most of the
+files resident); splits and subsets are views that hold episode bounds, not rows. The passes
+over everything (the hash checks, the validation, the statistics, the content fingerprint,
+:meth:`~MemmapTrajectoryDataset.save`) and the scattered rows of the episodes' first steps are
+read with ordinary file reads, which leave nothing mapped. Resident memory stays flat in the
+size of the data.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import mmap
 import os
 import sys
 import warnings
@@ -35,8 +39,8 @@ from torchrl_pcm.data.validation import validate_transitions
 
 __all__ = ["BLOCK_ROWS", "MemmapTrajectoryDataset"]
 
-#: rows per block of the passes over the whole dataset (about 27 MB of a Hopper dataset's fields)
-BLOCK_ROWS = 1 << 18
+#: rows per block of the passes over the whole dataset (about 7 MB of a Hopper dataset's fields)
+BLOCK_ROWS = 1 << 16
 
 
 class MemmapTrajectoryDataset(TrajectoryDataset):
@@ -86,7 +90,6 @@ class MemmapTrajectoryDataset(TrajectoryDataset):
 
     def __init__(self, directory: str | os.PathLike):
         from torchrl_pcm.data.storage import (
-            _DTYPES,
             _FIELDS,
             _check_counts,
             _field_path,
@@ -100,13 +103,15 @@ class MemmapTrajectoryDataset(TrajectoryDataset):
         meta, fields, by_name = _read_meta(root)
         n = meta["num_transitions"]
         store = TensorDict({}, batch_size=[n])
-        self._files = {}
+        self._files, self._maps = {}, []
         for name, key in by_name.items():
             path = _field_path(root, name, fields[name], key, meta)  # sizes and hashes checked
-            dtype, shape = _DTYPES[_FIELDS[key][0]], fields[name]["shape"]
-            mapped = torch.from_file(str(path), shared=False, size=int(np.prod(shape)), dtype=dtype)
-            store.set(key, mapped.view(shape))
-            self._files[key] = (path, np.dtype(_FIELDS[key][0]).newbyteorder("<"), tuple(shape[1:]))
+            shape, dtype = fields[name]["shape"], np.dtype(_FIELDS[key][0]).newbyteorder("<")
+            with open(path, "rb") as f:  # the map outlives the file object
+                mapped = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_COPY)
+            self._maps.append(mapped)
+            store.set(key, torch.from_numpy(np.frombuffer(mapped, dtype=dtype)).view(shape))
+            self._files[key] = (path, dtype, tuple(shape[1:]))
         self.root = root
         self.info = DatasetInfo.from_dict(meta["info"])
         self._store = store
@@ -129,6 +134,18 @@ class MemmapTrajectoryDataset(TrajectoryDataset):
             f.seek(start * per_row * dtype.itemsize)
             array = np.fromfile(f, dtype=dtype, count=(stop - start) * per_row)
         return torch.from_numpy(array.astype(dtype.newbyteorder("="), copy=False)).reshape(stop - start, *row_shape)
+
+    def _read_rows(self, key, rows: torch.Tensor) -> torch.Tensor:
+        """Scattered rows of one field, each read from its file: gathering them through the map
+        would map far more than the rows (the kernel maps the pages around each fault)."""
+        path, dtype, row_shape = self._files[key]
+        size = int(np.prod(row_shape)) * dtype.itemsize
+        raw = bytearray(len(rows) * size)
+        with open(path, "rb", buffering=0) as f:
+            for i, row in enumerate(rows.tolist()):
+                raw[i * size:(i + 1) * size] = os.pread(f.fileno(), size, row * size)
+        array = np.frombuffer(raw, dtype=dtype).astype(dtype.newbyteorder("="))
+        return torch.from_numpy(array).reshape(len(rows), *row_shape)
 
     def _ranges(self, block_rows: int | None = None):
         """File row ranges ``(start, stop)`` of this view's episodes: contiguous episodes merged,
@@ -216,7 +233,11 @@ class MemmapTrajectoryDataset(TrajectoryDataset):
     @property
     def data(self) -> TensorDict:
         """The flat transitions ``[N]``: the mapped tensors for a whole dataset; a subset's rows
-        are gathered into memory."""
+        are gathered into memory.
+
+        The mapped tensors are for reading: a write stays private to this process and is
+        dropped when a gather of :meth:`episodes` releases the pages.
+        """
         if self._whole:
             return self._store
         return self._store[self._rows(torch.arange(self.num_episodes))]
@@ -243,15 +264,15 @@ class MemmapTrajectoryDataset(TrajectoryDataset):
 
     @property
     def episode_ids(self) -> torch.Tensor:
-        return self._store.get("episode")[self._file_starts]
+        return self._read_rows("episode", self._file_starts)
 
     @property
     def episode_policy_ids(self) -> torch.Tensor:
-        return self._store.get("policy_id")[self._file_starts]
+        return self._read_rows("policy_id", self._file_starts)
 
     @property
     def initial_observations(self) -> torch.Tensor:
-        return self._store.get("observation")[self._file_starts]
+        return self._read_rows("observation", self._file_starts)
 
     def compute_stats(self, eps: float = 1e-6) -> DatasetStats:
         """Statistics over this dataset, computed block by block from the files."""
@@ -290,4 +311,11 @@ class MemmapTrajectoryDataset(TrajectoryDataset):
         lengths = self._lengths[idx]
         if length is None:
             length = int(lengths.max()) if idx.numel() else 0
-        return _pad_episodes(self._store[self._rows(idx)], lengths, idx, length)
+        batch = _pad_episodes(self._store[self._rows(idx)], lengths, idx, length)
+        self._release()
+        return batch
+
+    def _release(self) -> None:
+        """Unmap the pages the last gather touched from this process (they stay in the page cache)."""
+        for mapped in self._maps:
+            mapped.madvise(mmap.MADV_DONTNEED)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 from collections.abc import Iterable, Mapping
 
 import torch
@@ -146,7 +147,7 @@ def compute_stats_chunked(blocks: Iterable[TensorDictBase], eps: float = 1e-6) -
     obs_m, delta_m, rew_m = _Moments(width), _Moments(width), _Moments(1)
     low = torch.full((width,), float("inf"), dtype=torch.float64)
     high = torch.full((width,), float("-inf"), dtype=torch.float64)
-    for block in (first, second, *blocks):
+    for block in itertools.chain((first, second), blocks):  # one block in memory at a time
         obs = block.get(keys.OBSERVATION).double()
         valid = block.get(keys.VALID_NEXT)
         nxt = block.get(keys.NEXT_OBSERVATION).double()
