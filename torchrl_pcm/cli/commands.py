@@ -172,32 +172,55 @@ def cmd_true_value(args) -> None:
 def cmd_train(args) -> None:
     import torch
 
-    from torchrl_pcm.data import TrajectoryDataset
-    from torchrl_pcm.training import TrainingConfig, WorldModelTrainer, build_model
-
     _check_output_file(args.out, "--out")
     run_dir = Path(args.run_dir) if args.run_dir else Path(args.out).with_suffix("")
     if run_dir.exists() and not run_dir.is_dir():
         raise ValueError(f"run directory {run_dir} exists and is not a directory; pass --run-dir")
+    if args.distributed_sampling and not args.distributed:
+        raise ValueError("--distributed-sampling needs --distributed (and torchrun)")
+    ctx, joined = None, False
+    if args.distributed:
+        from torchrl_pcm.training.distributed import init_distributed
+
+        joined = not torch.distributed.is_initialized()
+        ctx = init_distributed()
+    try:
+        _train(args, run_dir, ctx)
+    finally:
+        if joined:  # the group this command joined (a caller's own group stays theirs)
+            torch.distributed.destroy_process_group()
+
+
+def _train(args, run_dir: Path, ctx) -> None:
+    import torch
+
+    from torchrl_pcm.data import TrajectoryDataset
+    from torchrl_pcm.training import TrainingConfig, WorldModelTrainer, build_model
+
+    main = ctx is None or ctx.is_main  # rank 0 alone prints and writes the model
     started = time.time()
-    dataset = TrajectoryDataset.load(args.data)
+    dataset = TrajectoryDataset.load(args.data, mmap=args.mmap)
     logger = None if args.logger == "none" else args.logger
     overrides = {k: v for k, v in dict(
         max_updates=args.max_updates, seed=args.seed, lr=args.lr, batch_episodes=args.batch_episodes,
         chunk_len=args.chunk_len, max_time_s=args.max_time, eval_every=args.eval_every,
         patience=args.patience, action_weight=args.action_weight, checkpoint_every=args.checkpoint_every,
         num_elites=args.num_elites, bootstrap=args.bootstrap or None,
+        distributed_sampling=args.distributed_sampling,
     ).items() if v is not None}
+    progress = not args.quiet and main
     if args.resume:
-        trainer = WorldModelTrainer.resume(args.resume, dataset, out_dir=run_dir, logger=logger,
-                                 progress=not args.quiet, **overrides)
+        trainer = WorldModelTrainer.resume(args.resume, dataset, out_dir=run_dir, distributed=ctx,
+                                           logger=logger, progress=progress, **overrides)
     else:
-        config = TrainingConfig(logger=logger, progress=not args.quiet, **overrides)
+        config = TrainingConfig(logger=logger, progress=progress, **overrides)
         torch.manual_seed(config.seed)
         model_overrides = {k: v for k, v in dict(embedding_size=args.embedding_size,
                                                  ensemble_size=args.ensemble_size).items() if v is not None}
         model = build_model(dataset, policy_conditioned=not args.pam, **model_overrides)
-        trainer = WorldModelTrainer(model, dataset, config, out_dir=run_dir)
+        if ctx is not None:
+            model.to(ctx.device)
+        trainer = WorldModelTrainer(model, dataset, config, out_dir=run_dir, distributed=ctx)
     try:
         model = trainer.fit()
     except KeyboardInterrupt:
@@ -206,6 +229,8 @@ def cmd_train(args) -> None:
             raise _Interrupted(f"interrupted; the run's last checkpoint is {last} "
                                f"(continue with --resume {last})") from None
         raise _Interrupted("interrupted before the first checkpoint; nothing was saved") from None
+    if not main:
+        return
     try:
         model.save(args.out)
     except OSError as err:

@@ -200,6 +200,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="updates between trainer checkpoints (RUN_DIR/last.pt; default 1000; 0: only at "
                         "the end and at Ctrl-C)")
     p.add_argument("--resume", default=None, metavar="CKPT", help="continue from a trainer checkpoint (last.pt)")
+    p.add_argument("--mmap", action="store_true",
+                   help="read the dataset through memory maps, episode by episode, instead of loading it "
+                        "(datasets larger than RAM; the same weights)")
+    p.add_argument("--distributed", action="store_true",
+                   help="train across the processes torchrun starts (torchrun --nproc_per_node N -m "
+                        "torchrl_pcm.cli train ... --distributed): DDP, gloo on CPU, NCCL on GPU")
+    p.add_argument("--distributed-sampling", choices=("independent", "shard"), default=None,
+                   help="--distributed: each rank draws its share of a batch from its own stream "
+                        "(independent, default), or keeps its share of the single-process batch (shard: "
+                        "the single-process result up to float rounding)")
     def add_ope(p):
         p.add_argument("--model", required=True, help="a model file from `train`")
         _add_policy_args(p, "a target policy (repeatable; syntax below)")
