@@ -205,7 +205,7 @@ def _train(args, run_dir: Path, ctx) -> None:
         max_updates=args.max_updates, seed=args.seed, lr=args.lr, batch_episodes=args.batch_episodes,
         chunk_len=args.chunk_len, max_time_s=args.max_time, eval_every=args.eval_every,
         patience=args.patience, action_weight=args.action_weight, checkpoint_every=args.checkpoint_every,
-        num_elites=args.num_elites, bootstrap=args.bootstrap or None,
+        num_elites=args.num_elites, bootstrap=args.bootstrap or None, selection_metric=args.selection_metric,
         distributed_sampling=args.distributed_sampling,
     ).items() if v is not None}
     progress = not args.quiet and main
@@ -370,6 +370,7 @@ def cmd_benchmark(args) -> None:
         max_updates=args.max_updates, max_time_s=args.max_time_s, action_weight=args.action_weight,
         num_rollouts=args.num_rollouts, eval_max_steps=args.eval_max_steps, gamma=args.gamma,
         fqe_steps=args.fqe_steps, ensemble_size=args.ensemble_size, bootstrap=args.bootstrap,
+        selection_metric=args.selection_metric,
         out_dir=args.out, reuse_dir=args.reuse,
     )
     # None: not given (0 and 0.0 are values, e.g. --action-weight 0)

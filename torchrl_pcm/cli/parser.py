@@ -71,6 +71,8 @@ def _add_policy_args(p, help_: str) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from torchrl_pcm.training.config import SELECTION_METRICS
+
     parser = _Parser(
         prog="torchrl-pcm", formatter_class=_Formatter,
         description="Policy-conditioned environment models for TorchRL: judge, pick and plan with "
@@ -133,6 +135,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="PCM and PAM as ensembles of this many members (adds interval coverage to the report)")
     p.add_argument("--bootstrap", action="store_true", default=None,
                    help="ensembles: each member trains on its own bootstrap resample of episodes")
+    p.add_argument("--selection-metric", choices=SELECTION_METRICS, default=None,
+                   help="holdout score that picks each model's kept weights (default dynamics_mse)")
     p.add_argument("--out", default=None, help="output directory")
     p.add_argument("--reuse", default=None, metavar="DIR", help="reuse the dataset and true values of this run")
 
@@ -193,6 +197,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ensembles: each member trains on its own bootstrap resample of episodes")
     p.add_argument("--num-elites", type=_positive_int, default=None,
                    help="ensembles: keep the best N members by holdout error (default: all)")
+    p.add_argument("--selection-metric", choices=SELECTION_METRICS, default=None,
+                   help="holdout score for early stopping and the kept weights (default dynamics_mse)")
     p.add_argument("--logger", choices=["csv", "wandb", "tensorboard", "none"], default="csv",
                    help="metrics logger; wandb runs offline unless WANDB_MODE says otherwise")
     p.add_argument("--run-dir", default=None, help="checkpoints and logs (default: OUT without suffix)")
