@@ -46,7 +46,8 @@ class EnsembleLinear(nn.Module):
         if self.weight.shape[0] == 1:
             return F.linear(x, self.weight[0], self.bias[0])
         flat = x.reshape(x.shape[0], -1, x.shape[-1])
-        out = torch.baddbmm(self.bias.unsqueeze(1), flat, self.weight.transpose(1, 2))
+        # bmm then add: baddbmm's backward through a broadcast bias is ~20% slower on CPU
+        out = torch.bmm(flat, self.weight.transpose(1, 2)) + self.bias.unsqueeze(1)
         return out.reshape(*x.shape[:-1], self.out_features)
 
 
@@ -62,8 +63,8 @@ class EnsembleLayerNorm(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.weight.shape[0] == 1:
             return F.layer_norm(x, (self.dim,), self.weight[0], self.bias[0])
-        normed = F.layer_norm(x, (self.dim,))
-        return normed * _per_member(self.weight, x.ndim) + _per_member(self.bias, x.ndim)
+        return torch.addcmul(_per_member(self.bias, x.ndim), F.layer_norm(x, (self.dim,)),
+                             _per_member(self.weight, x.ndim))
 
 
 class ResidualBlock(nn.Module):
