@@ -207,3 +207,16 @@ def test_without_ray_everything_else_imports_and_the_error_names_the_extra(model
     assert done.returncode == 2, done.stderr
     assert "ImportError:" in done.stdout and "pip install torchrl-pcm[ray]" in done.stdout
     assert "torchrl-pcm evaluate: error: " in done.stderr and "pip install torchrl-pcm[ray]" in done.stderr
+
+
+def test_the_callers_print_is_left_alone(ray):
+    import builtins
+
+    before = builtins.print
+    from torchrl_pcm.distributed import _import_ray
+
+    _import_ray()
+    from ray.experimental import tqdm_ray
+
+    tqdm_ray.instance()  # what Ray's driver calls when a worker's output arrives
+    assert builtins.print is before

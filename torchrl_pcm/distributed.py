@@ -40,6 +40,9 @@ _RESERVED = ("model_or_env", "policies", "progress")
 
 def _import_ray():
     """``ray``, or an ImportError that names the extra to install."""
+    # Ray's driver otherwise replaces builtins.print (with its tqdm-safe print) the first time a
+    # worker's output reaches it: a library must not change the caller's print
+    os.environ.setdefault("RAY_TQDM_PATCH_PRINT", "0")
     try:
         import ray
     except ImportError as err:
