@@ -37,9 +37,10 @@ class EnsembleLinear(nn.Module):
         self.in_features, self.out_features = in_features, out_features
         self.weight = nn.Parameter(torch.empty(ensemble_size, out_features, in_features))
         self.bias = nn.Parameter(torch.empty(ensemble_size, out_features))
-        # nn.Linear's initialisation (kaiming_uniform(a=sqrt(5)) is U(-1/sqrt(in), 1/sqrt(in)))
+        # nn.Linear's initialisation, call for call (its float bounds included), member by member
+        for member in self.weight:
+            nn.init.kaiming_uniform_(member, a=math.sqrt(5))
         bound = 1.0 / math.sqrt(in_features) if in_features else 0.0
-        nn.init.uniform_(self.weight, -bound, bound)
         nn.init.uniform_(self.bias, -bound, bound)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
