@@ -270,7 +270,7 @@ def test_replay_errors_match_a_hand_rolled_replay_and_can_drive_model_selection(
     low, high = ImaginedStep(model).observation_bounds()
     for k in range(2):  # one member alone, step by step: predict, clamp, compare
         member = model.select_members([k]).eval()
-        errs, sq, n, real, imag = [], 0.0, 0, [], []
+        sq, n, real, imag = 0.0, 0, [], []
         for e in range(3):
             length = int(episodes["pcm", "mask"][e].sum())
             obs, state = episodes["observation"][e, :1], member.initial_state((1,))

@@ -147,8 +147,7 @@ def test_tables_show_the_ensemble_columns_only_with_an_ensemble():
 
 
 def test_cli_select_rank_by(monkeypatch, tmp_path, capsys):
-    from torchrl_pcm.cli import build_parser, main
-    from torchrl_pcm.cli import commands
+    from torchrl_pcm.cli import build_parser, commands, main
     from torchrl_pcm.evaluation import ope
 
     parser = build_parser()
