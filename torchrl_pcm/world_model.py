@@ -21,60 +21,17 @@ from tensordict.nn import TensorDictModuleBase
 from torch.nn import functional as F
 from torchrl.modules import TanhNormal
 
+from torchrl_pcm.checkpoint import (  # noqa: F401 (importable here, as before)
+    CHECKPOINT_FORMAT,
+    CHECKPOINT_VERSION,
+    checkpoint_payload,
+    model_from_payload,
+)
 from torchrl_pcm.ensemble import MemberLayout
 from torchrl_pcm.fileio import atomic_torch_save, read_checkpoint
 from torchrl_pcm.keys import EMBEDDING, HIDDEN, MEMBER, TERMINATION_PROB
+from torchrl_pcm.model_config import WorldModelConfig
 from torchrl_pcm.nn import PolicyEncoder, ResidualMLP, SoftClampedLogVar
-
-CHECKPOINT_FORMAT = "torchrl-pcm/world-model"
-#: 2 added ensembles (a leading member dimension on every weight); format-1 files still load
-CHECKPOINT_VERSION = 2
-
-
-
-@dataclasses.dataclass
-class WorldModelConfig:
-    """Architecture of a :class:`PolicyConditionedWorldModel` (defaults: the paper's appendix B).
-
-    Args:
-        obs_dim, act_dim: observation and action sizes.
-        policy_conditioned: ``False`` builds PAM, the same dynamics network without encoder/decoder.
-        hidden_size, num_layers, dropout: the dynamics residual MLP.
-        encoder_hidden_size, encoder_layers, embedding_size: the GRU policy encoder and z's size.
-        decoder_hidden_size, decoder_layers: the policy decoder p(a | s, z).
-        learned_termination: add a termination-probability head to the dynamics.
-        action_low, action_high: action bounds (the decoder's tanh-Gaussian support).
-        init_max_logvar, init_min_logvar: initial soft bounds of the predicted log-variance.
-        ensemble_size: ``K`` independently initialised members held in batched weights.
-    """
-
-    obs_dim: int
-    act_dim: int
-    policy_conditioned: bool = True
-    hidden_size: int = 200
-    num_layers: int = 4
-    dropout: float = 0.1
-    encoder_hidden_size: int = 128
-    encoder_layers: int = 3
-    embedding_size: int = 128
-    decoder_hidden_size: int = 200
-    decoder_layers: int = 4
-    learned_termination: bool = False
-    action_low: list[float] | float = -1.0
-    action_high: list[float] | float = 1.0
-    init_max_logvar: float = 0.5
-    init_min_logvar: float = -10.0
-    ensemble_size: int = 1
-
-    def __post_init__(self):
-        for name in ("obs_dim", "act_dim", "hidden_size", "num_layers", "encoder_hidden_size",
-                     "encoder_layers", "embedding_size", "decoder_hidden_size", "decoder_layers",
-                     "ensemble_size"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or value < 1:
-                raise ValueError(f"WorldModelConfig.{name} must be a positive int, got {value!r}")
-        if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"WorldModelConfig.dropout must be in [0, 1), got {self.dropout}")
 
 
 class DynamicsPrediction(NamedTuple):
@@ -378,18 +335,7 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
     def checkpoint_dict(self, state_dict: Mapping | None = None) -> dict:
         """Everything needed to rebuild the model: format tags, config, weights, buffers
         (``state_dict``: other weights of this architecture to write instead, e.g. the best)."""
-        from torchrl_pcm import __version__
-
-        return {
-            "format": CHECKPOINT_FORMAT,
-            "format_version": CHECKPOINT_VERSION,
-            "package_version": __version__,
-            "config": dataclasses.asdict(self.config),
-            "state_dict": {k: v.detach().cpu() for k, v in (state_dict or self.state_dict()).items()},
-            "env_id": self.env_id,
-            "initial_observations": None if self.initial_observations is None
-            else self.initial_observations.detach().cpu(),
-        }
+        return checkpoint_payload(self, state_dict)
 
     def check_finite(self, when: str = "", state_dict: Mapping | None = None) -> None:
         """Raise ``FloatingPointError`` if a weight or statistic is NaN/inf (a diverged model)."""
@@ -409,32 +355,8 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
 
     @classmethod
     def from_checkpoint_dict(cls, payload: Mapping, source: str = "<dict>"):
-        if "model" in payload and isinstance(payload["model"], Mapping):  # a trainer checkpoint
-            payload = payload["model"]
-        if payload.get("format") != CHECKPOINT_FORMAT:
-            raise ValueError(
-                f"{source} is not a torchrl-pcm world-model checkpoint "
-                f"(format {payload.get('format')!r}, expected {CHECKPOINT_FORMAT!r})"
-            )
-        version = payload.get("format_version")
-        if version not in (1, CHECKPOINT_VERSION):
-            raise ValueError(
-                f"{source} has checkpoint format version {version!r} "
-                f"(written by torchrl-pcm {payload.get('package_version')}); this version reads "
-                f"format versions 1 and {CHECKPOINT_VERSION}"
-            )
-        try:
-            config = WorldModelConfig(**payload["config"])
-            model = cls(config)
-            state_dict = payload["state_dict"]
-            if version == 1:  # a single model: its weights gain the member dimension
-                state_dict = model.upgrade_state_dict(state_dict)
-            model.load_state_dict(state_dict)
-            model.env_id = payload.get("env_id")
-            model.initial_observations = payload.get("initial_observations")
-        except (TypeError, KeyError, RuntimeError, ValueError) as err:
-            raise ValueError(f"{source}: checkpoint does not match this model class: {err}") from err
-        return model
+        """The model a :meth:`checkpoint_dict` (or a trainer checkpoint) describes, any format version."""
+        return model_from_payload(cls, payload, source)
 
     @classmethod
     def load(cls, path: str | os.PathLike, map_location=None) -> PolicyConditionedWorldModel:
