@@ -139,6 +139,7 @@ class WorldModelTrainer:
         self.time_in_model = 0.0
         self.time_in_eval = 0.0
         self.transitions_seen = 0
+        self._cpu_start = time.process_time()  # reset by fit()
         self._ddp = None
         if self.dist is not None:
             self._init_distributed()
@@ -177,7 +178,7 @@ class WorldModelTrainer:
         if self.updates == 0:
             torch.manual_seed(c.seed if self.dist is None else rank_seed(c.seed, self.dist.rank))
         self._open_logger()
-        start = time.perf_counter()
+        start, self._cpu_start = time.perf_counter(), time.process_time()
         bar = tqdm(total=c.max_updates, initial=self.updates, disable=not (c.progress and self._is_main()),
                    desc="train " + ("PCM" if self.model.policy_conditioned else "PAM"), unit="upd")
         stopped_early = False
@@ -357,7 +358,9 @@ class WorldModelTrainer:
                 f"training diverged by update {self.updates}: the holdout error is {score}; "
                 "nothing non-finite was saved; lower the learning rate"
             )
-        entry = {"updates": self.updates, "holdout_mse": float(mse.mean())}
+        # CPU-seconds of this process since fit() began: what the training benchmarks compare
+        entry = {"updates": self.updates, "holdout_mse": float(mse.mean()),
+                 "cpu_s": time.process_time() - self._cpu_start}
         if metric != "dynamics_mse":
             entry[f"holdout_{metric}"] = score
         if len(scores) > 1:

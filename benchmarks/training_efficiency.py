@@ -1,0 +1,188 @@
+"""Holdout quality and OPE error against CPU-seconds, for training settings side by side.
+
+    # train: one JSON per (setting, method, seed) under OUT; run several at once, one per core
+    PYTHONPATH=. python benchmarks/training_efficiency.py train --run /tmp/cal/hopper --out /tmp/eff/hopper \\
+        --setting episodes --set max_updates=15000 --methods PCM --seeds 0 1 2
+    PYTHONPATH=. python benchmarks/training_efficiency.py train --run /tmp/cal/hopper --out /tmp/eff/hopper \\
+        --setting streams --set max_updates=5000 batch_composition=streams --methods PCM --seeds 0 1 2
+    # report: a markdown table and OUT/efficiency.png
+    PYTHONPATH=. python benchmarks/training_efficiency.py report /tmp/eff/hopper
+
+``--run`` is a finished ``torchrl-pcm benchmark`` run: its saved dataset and true values
+(``data/``, ``truth.json``) are reused, so every setting sees the same data and truth. Models are
+the benchmark's CPU sizes; no early stopping (the whole curve is recorded). At each of ``--marks``
+updates, the weights with the best holdout dynamics MSE so far are evaluated on the run's targets
+(normalised absolute error, Spearman, regret@1), with the CPU-seconds spent to get there. The
+true values only score the estimates; nothing is chosen on them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from torchrl_pcm.benchmark import CPU_MODEL, make_policies
+from torchrl_pcm.data import TrajectoryDataset
+from torchrl_pcm.evaluation import evaluate
+from torchrl_pcm.metrics import absolute_error, rank_correlation, regret_at_k
+from torchrl_pcm.training import TrainingConfig, WorldModelTrainer, build_model
+
+
+def _value(text: str):
+    for cast in (int, float):
+        try:
+            return cast(text)
+        except ValueError:
+            pass
+    return {"true": True, "false": False, "none": None}.get(text.lower(), text)
+
+
+class _MarkingTrainer(WorldModelTrainer):
+    """Keeps a copy of the best-so-far weights (and the CPU time) at each mark."""
+
+    def __init__(self, *args, marks=(), **kwargs):
+        super().__init__(*args, **kwargs)
+        self.marks, self.snapshots = set(marks), {}
+
+    def _evaluate(self) -> bool:
+        stop = super()._evaluate()
+        if self.updates in self.marks:
+            self.snapshots[self.updates] = (copy.deepcopy(self.best_state), self.history[-1]["cpu_s"])
+        return stop
+
+
+def train(args) -> None:
+    run = args.run
+    truth = json.loads((run / "truth.json").read_text())
+    settings = truth["settings"]
+    names = settings["targets"]
+    true_v = [truth["values"][n]["value"] for n in names]
+    dataset = TrajectoryDataset.load(run / "data")
+    overrides = dict(kv.split("=", 1) for kv in args.set)
+    overrides = {k: _value(v) for k, v in overrides.items()}
+    max_updates = overrides.setdefault("max_updates", 5000)
+    marks = sorted({m for m in args.marks if m <= max_updates} | {max_updates})
+    args.out.mkdir(parents=True, exist_ok=True)
+    for method in args.methods:
+        for seed in args.seeds:
+            path = args.out / f"{args.setting}-{method}-seed{seed}.json"
+            if path.exists():
+                print(f"{path} exists; skipped", flush=True)
+                continue
+            torch.manual_seed(seed)
+            model = build_model(dataset, policy_conditioned=method == "PCM", **CPU_MODEL)
+            config = TrainingConfig(**{"eval_every": args.eval_every, "patience": 10**6, "seed": seed,
+                                       "logger": None, "progress": False, "checkpoint_every": 0,
+                                       "action_weight": 0.01 if method == "PCM" else 0.0, **overrides})
+            trainer = _MarkingTrainer(model, dataset, config, marks=marks)
+            wall = time.perf_counter()
+            trainer.fit()
+            wall = time.perf_counter() - wall
+            at_marks = []
+            for mark, (state, cpu_s) in sorted(trainer.snapshots.items()):
+                model.load_state_dict(state)
+                targets = make_policies(names, settings["env_id"], settings["policy_dir"])
+                est = evaluate(model.eval(), targets, num_rollouts=10, max_steps=settings["max_steps"],
+                               gamma=settings["gamma"], seed=seed, initial_observations=dataset,
+                               env_id=settings["env_id"], progress=False)
+                values = [est[n].value for n in names]
+                at_marks.append({"updates": mark, "cpu_s": cpu_s, "values": values,
+                                 "absolute_error": absolute_error(true_v, values),
+                                 "spearman": rank_correlation(true_v, values),
+                                 "regret@1": regret_at_k(true_v, values, k=1),
+                                 "mean_length": [est[n].mean_length for n in names]})
+            record = {"setting": args.setting, "method": method, "seed": seed, "overrides": overrides,
+                      "wall_s": wall, "history": trainer.history, "marks": at_marks,
+                      "targets": names, "true_values": true_v,
+                      "true_lengths": [truth["values"][n].get("mean_length") for n in names]}
+            path.write_text(json.dumps(record, indent=1))
+            last = at_marks[-1]
+            print(f"{args.setting} {method} seed {seed}: {trainer.updates} updates, {last['cpu_s']:.0f} CPU-s, "
+                  f"best holdout {min(h['holdout_mse'] for h in trainer.history):.4f}, "
+                  f"OPE error {last['absolute_error']:.3f}", flush=True)
+
+
+def report(args) -> None:
+    records = [json.loads(p.read_text()) for p in sorted(args.out.glob("*-seed*.json"))]
+    groups: dict[tuple, list] = {}
+    for r in records:
+        groups.setdefault((r["setting"], r["method"]), []).append(r)
+    print("| setting | method | seeds | updates | CPU-s | best holdout MSE | OPE abs. error | Spearman | regret@1 |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for (setting, method), rs in sorted(groups.items()):
+        for mark in sorted({m["updates"] for r in rs for m in r["marks"]}):
+            rows = [(r, next(m for m in r["marks"] if m["updates"] == mark)) for r in rs
+                    if any(m["updates"] == mark for m in r["marks"])]
+            best = [min(h["holdout_mse"] for h in r["history"] if h["updates"] <= mark) for r, _ in rows]
+
+            def cell(xs, fmt=".3f"):
+                return f"{np.mean(xs):{fmt}} ± {np.std(xs):{fmt}}"
+
+            print(f"| {setting} | {method} | {len(rows)} | {mark} | {np.mean([m['cpu_s'] for _, m in rows]):.0f} | "
+                  f"{cell(best, '.4f')} | {cell([m['absolute_error'] for _, m in rows])} | "
+                  f"{cell([m['spearman'] for _, m in rows])} | {cell([m['regret@1'] for _, m in rows])} |")
+    _plot(groups, args.out / "efficiency.png")
+    print(f"\nplot: {args.out / 'efficiency.png'}")
+
+
+def _plot(groups: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+    for (setting, method), rs in sorted(groups.items()):
+        label = f"{method} {setting} ({len(rs)} seeds)"
+        line = None
+        for r in rs:  # each seed's running best holdout MSE against CPU-seconds
+            cpu = [h["cpu_s"] for h in r["history"]]
+            best = np.minimum.accumulate([h["holdout_mse"] for h in r["history"]])
+            line = ax1.plot(cpu, best, color=None if line is None else line[0].get_color(), alpha=0.8,
+                            label=label if line is None else None)
+        marks = sorted({m["updates"] for r in rs for m in r["marks"]})
+        xs = [np.mean([m["cpu_s"] for r in rs for m in r["marks"] if m["updates"] == k]) for k in marks]
+        ys = [[m["absolute_error"] for r in rs for m in r["marks"] if m["updates"] == k] for k in marks]
+        ax2.errorbar(xs, [np.mean(y) for y in ys], yerr=[np.std(y) for y in ys], marker="o", capsize=3,
+                     color=line[0].get_color(), label=label)
+    ax1.set(xlabel="CPU-seconds", ylabel="best holdout dynamics MSE (normalised)", yscale="log",
+            title="holdout one-step error")
+    ax2.set(xlabel="CPU-seconds", ylabel="normalised absolute OPE error", title="OPE error (mean ± std over seeds)")
+    for ax in (ax1, ax2):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    t = sub.add_parser("train")
+    t.add_argument("--run", type=Path, required=True, help="a finished `torchrl-pcm benchmark` run")
+    t.add_argument("--out", type=Path, required=True)
+    t.add_argument("--setting", required=True, help="a name for these TrainingConfig overrides")
+    t.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE", help="TrainingConfig overrides")
+    t.add_argument("--methods", nargs="+", default=["PCM", "PAM"])
+    t.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    t.add_argument("--eval-every", type=int, default=250)
+    t.add_argument("--marks", nargs="*", type=int, default=[1000, 2000, 3000, 5000, 10000, 15000])
+    t.add_argument("--threads", type=int, default=1)
+    r = sub.add_parser("report")
+    r.add_argument("out", type=Path)
+    args = parser.parse_args()
+    if args.command == "train":
+        torch.set_num_threads(args.threads)
+        train(args)
+    else:
+        report(args)
+
+
+if __name__ == "__main__":
+    main()
