@@ -125,14 +125,18 @@ def _train(data, ensemble_size=1, out_dir=None, **kw):
     return trainer, trainer.fit()
 
 
-@pytest.mark.parametrize("ensemble_size, kw", [(1, {}), (2, {"bootstrap": True, "selection_metric": "replay_mse"})],
-                         ids=["single", "ensemble"])
+@pytest.mark.parametrize("ensemble_size, kw", [(1, {}), (2, {"bootstrap": True, "selection_metric": "replay_mse"}),
+                                                (2, {"batch_composition": "streams", "bootstrap": True})],
+                         ids=["single", "ensemble", "ensemble-streams"])
 def test_training_from_memmap_gives_the_same_weights(dataset, saved, ensemble_size, kw):
     mm = TrajectoryDataset.load(saved, mmap=True)
     ref_trainer, ref = _train(dataset, ensemble_size, **kw)
     trainer, model = _train(mm, ensemble_size, **kw)
     assert trainer.train_data is None  # nothing padded whole: every batch gathered its episodes
-    assert trainer.history == ref_trainer.history
+    def scores(history):  # every entry but the CPU time it took
+        return [{k: v for k, v in h.items() if k != "cpu_s"} for h in history]
+
+    assert scores(trainer.history) == scores(ref_trainer.history)
     assert_same(model.state_dict(), ref.state_dict())
 
 

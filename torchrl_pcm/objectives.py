@@ -9,7 +9,7 @@ from tensordict import TensorDict, TensorDictBase
 from torch.nn import functional as F
 from torchrl.objectives import LossModule
 
-from torchrl_pcm.keys import EMBEDDING, HIDDEN, MASK, VALID_NEXT
+from torchrl_pcm.keys import EMBEDDING, HIDDEN, IS_INIT, MASK, VALID_NEXT
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
 
@@ -38,7 +38,9 @@ class PCMLoss(LossModule):
     The encoder state at the chunk's first step is read from the input, TorchRL-style:
     ``("pcm", "hidden")`` ``[B, T, layers, H]`` and ``("pcm", "embedding")`` ``[B, T, E]``, of which
     step 0 is used (an expanded view costs nothing); without them the chunks start their
-    episodes. The output holds ``loss_dynamics``, ``loss_action``, ``loss_logvar_bound`` (and
+    episodes. Rows whose ``"is_init"`` is ``True`` at step 0 start their episode there (the
+    carried state is ignored), so one batch may mix chunks that continue episodes and chunks
+    that start them. The output holds ``loss_dynamics``, ``loss_action``, ``loss_logvar_bound`` (and
     ``loss_termination``), the diagnostics ``dynamics_mse`` and ``action_nll``, and the detached
     encoder state after the chunk under ``("pcm", "hidden")`` / ``("pcm", "embedding")``
     (``[B, ...]``) for truncated BPTT.
@@ -71,6 +73,7 @@ class PCMLoss(LossModule):
         valid_next: tuple = VALID_NEXT
         hidden: tuple = HIDDEN
         embedding: tuple = EMBEDDING
+        is_init: str = IS_INIT
 
     default_keys = _AcceptedKeys
 
@@ -123,13 +126,15 @@ class PCMLoss(LossModule):
         valid_next = tensordict.get(k.valid_next, None)
         dyn_mask = mask if valid_next is None else mask & valid_next.reshape(mask.shape).bool()
 
-        state = None
+        state = reset = None
         if model.policy_conditioned and k.hidden in tensordict.keys(True):
             time_dim = obs.ndim - 2
             state = TensorDict({"hidden": tensordict.get(k.hidden).select(time_dim, 0),
                                 "embedding": tensordict.get(k.embedding).select(time_dim, 0)},
                                batch_size=obs.shape[:-2])
-        embeddings, last_state = model.sequence(obs, action, state)
+            if k.is_init in tensordict.keys(True):  # rows whose chunk starts a new episode
+                reset = tensordict.get(k.is_init).reshape(steps).select(time_dim, 0)
+        embeddings, last_state = model.sequence(obs, action, state, reset)
         pred = model.predict(obs, action, embeddings)
         target = model.normalize_targets(
             obs, tensordict.get(k.next_observation), tensordict.get(k.reward)

@@ -197,7 +197,8 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
             batch_size=batch, device=obs.device,
         )
 
-    def sequence(self, obs: torch.Tensor, action: torch.Tensor, state: TensorDictBase | None = None):
+    def sequence(self, obs: torch.Tensor, action: torch.Tensor, state: TensorDictBase | None = None,
+                 reset: torch.Tensor | None = None):
         """Embeddings for a chunk ``[B, T]`` and the state after it (truncated BPTT / training).
 
         Args:
@@ -205,6 +206,8 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
                 ``[K, B]`` for an ensemble (member ``k`` reads slice ``k``).
             state: encoder state at the chunk's first step, batch ``[*B]``; ``None`` means the
                 chunk starts its episodes.
+            reset: bool ``[*B]``: the rows whose chunk starts an episode (they start from
+                :meth:`initial_state`, whatever ``state`` holds).
 
         Returns:
             ``(embeddings [*B, T, E], state after the chunk)``; ``(None, None)`` for PAM.
@@ -213,7 +216,10 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
             return None, None
         batch = obs.shape[:-2]
         layout = self.members(batch)
-        state = self.initial_state(batch) if state is None else state
+        if state is None:
+            state = self.initial_state(batch)
+        elif reset is not None:
+            state = torch.where(reset.reshape(batch), self.initial_state(batch), state)
         z, last = self.encoder(layout.pack(self.encoder_inputs(obs, action), 2),
                                layout.pack(state.get("hidden"), 2))
         z = layout.unpack(z, 2)

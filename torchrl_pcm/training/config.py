@@ -13,6 +13,8 @@ _LOGGERS = (None, "csv", "wandb", "tensorboard", "mlflow")
 SELECTION_METRICS = ("dynamics_mse", "replay_return_error", "replay_mse")
 #: how the ranks of a run across processes choose their episodes
 _SAMPLINGS = ("independent", "shard")
+#: how a batch is made of episodes (see TrainingConfig.batch_composition)
+BATCH_COMPOSITIONS = ("episodes", "streams")
 
 
 @dataclasses.dataclass
@@ -59,6 +61,14 @@ class TrainingConfig:
             stream; ``"shard"``: every rank draws the whole batch from the common stream and
             keeps its share, which makes the run equal to a single-process run up to float
             rounding. One process: no effect.
+        batch_composition: ``"episodes"``: a batch is ``batch_episodes`` random episodes, read
+            together from their first step to the longest one's last chunk (short episodes sit
+            as padding until then; consecutive updates see the same episodes). ``"streams"``:
+            ``batch_episodes`` independent streams, each reading its own episode chunk by chunk
+            and moving to a fresh random episode when it ends, so every update mixes episodes
+            and positions and carries little padding. Streams start at a random chunk of their
+            first episode, with the encoder state computed from that episode's start, so z_t
+            always depends on the whole history either way.
 
     Examples:
         >>> TrainingConfig(max_updates=100, lr=3e-4).max_updates
@@ -88,6 +98,7 @@ class TrainingConfig:
     num_elites: int | None = None
     selection_metric: str = "dynamics_mse"
     distributed_sampling: str = "independent"
+    batch_composition: str = "episodes"
 
     @classmethod
     def gpu(cls, **overrides) -> TrainingConfig:
@@ -109,5 +120,8 @@ class TrainingConfig:
         if self.distributed_sampling not in _SAMPLINGS:
             raise ValueError(f"TrainingConfig.distributed_sampling must be one of {_SAMPLINGS}, "
                              f"got {self.distributed_sampling!r}")
+        if self.batch_composition not in BATCH_COMPOSITIONS:
+            raise ValueError(f"TrainingConfig.batch_composition must be one of {BATCH_COMPOSITIONS}, "
+                             f"got {self.batch_composition!r}")
         if not 0.0 < self.holdout_fraction < 1.0:
             raise ValueError(f"holdout_fraction must be in (0, 1), got {self.holdout_fraction}")

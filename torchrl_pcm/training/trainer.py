@@ -25,6 +25,7 @@ from torchrl_pcm.keys import MASK
 from torchrl_pcm.objectives import PCMLoss, total_loss
 from torchrl_pcm.training.config import TrainingConfig
 from torchrl_pcm.training.distributed import init_distributed, rank_seed
+from torchrl_pcm.training.streams import burn_in_state, start_positions, stream_chunk
 from torchrl_pcm.training.validation import replay_errors
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
@@ -149,6 +150,9 @@ class WorldModelTrainer:
         if c.batch_episodes < d.world_size:
             raise ValueError(f"TrainingConfig.batch_episodes={c.batch_episodes} is smaller than the "
                              f"{d.world_size} processes: every rank needs at least one episode per batch")
+        if c.distributed_sampling == "shard" and self._streams():
+            raise ValueError("TrainingConfig(batch_composition='streams') draws each rank's streams from its "
+                             "own random stream: use distributed_sampling='independent' with it")
         if c.distributed_sampling == "independent" and d.rank > 0:
             # after the member pools, which every rank shares: from here on, each rank's own stream
             self.generator.manual_seed(rank_seed(c.seed, d.rank))
@@ -220,44 +224,80 @@ class WorldModelTrainer:
         self.train_time_s = time.perf_counter() - start
         return self.model
 
+    def _streams(self) -> bool:
+        return self.config.batch_composition == "streams"
+
+    def _draw_episodes(self) -> torch.Tensor:
+        """Random training episodes for a batch: ``[B]``, or ``[K, B]`` (member k's in row k)."""
+        K, n = self.model.ensemble_size, len(self.train_lengths)
+        B = self.config.batch_episodes
+        if self.dist is not None and not self._sharded():
+            B = self.dist.share(B)  # this rank's share, from its own stream
+        idx = torch.randint(n, (B,) if K == 1 else (K, B), generator=self.generator)
+        if self.member_pools is not None:
+            idx = self.member_pools.gather(1, idx)
+        return idx.to(self.train_lengths.device)
+
     def _next_chunk(self):
         c = self.config
         if self._batch is None:
-            K, n = self.model.ensemble_size, len(self.train_lengths)
-            B = c.batch_episodes
-            if self.dist is not None and not self._sharded():
-                B = self.dist.share(B)  # this rank's share, from its own stream
-            shape = (B,) if K == 1 else (K, B)
-            idx = torch.randint(n, shape, generator=self.generator)
-            if self.member_pools is not None:
-                idx = self.member_pools.gather(1, idx)
-            self._set_batch(idx.to(self.train_lengths.device))
-        chunk = self._batch[..., self._t0:self._t0 + c.chunk_len]
+            idx = self._draw_episodes()
+            if self._streams():
+                self._set_batch(idx, start_positions(self.train_lengths[idx], c.chunk_len, self.generator))
+                self._state = burn_in_state(self.model, self._batch, self._t0, c.chunk_len)
+            else:
+                self._set_batch(idx)
+        if self._streams():
+            chunk = stream_chunk(self._batch, self._t0, c.chunk_len)
+        else:
+            chunk = self._batch[..., self._t0:self._t0 + c.chunk_len]
         if self._state is not None:  # the loss reads the carried state at step 0 (a free view)
             chunk = chunk.clone(recurse=False)
             chunk.set("pcm", chunk.get("pcm").clone(recurse=False).update(
                 self._state.unsqueeze(-1).expand(*chunk.shape)))
         return chunk
 
-    def _set_batch(self, indices: torch.Tensor, t0: int = 0, state=None):
+    def _set_batch(self, indices: torch.Tensor, t0: int | torch.Tensor = 0, state=None):
         """Episodes ``indices`` (``[B]``, or ``[K, B]``: member k's in row k), cut to the longest.
+
+        Streams: ``t0`` holds each stream's position, and the episodes are padded to the longest
+        training episode, so that any stream can take any episode next.
 
         With shard sampling across processes, ``indices`` and ``state`` are the whole batch's and
         this rank keeps its share; every rank runs as many chunks as the batch's longest episode.
         """
-        longest = int(self.train_lengths[indices].max())
+        longest = int(self.train_lengths.max() if self._streams() else self.train_lengths[indices].max())
         self._batch_indices = indices
         if self._sharded():
             indices = self.dist.shard(indices)
             state = None if state is None else self.dist.shard(state)
         elif self.dist is not None:
             longest = int(self.dist.all_reduce(torch.tensor(longest), "max"))
-        if self.train_data is not None:
-            self._batch = self.train_data[indices][..., :longest]
-        else:
-            flat = self._train_set.episodes(indices.flatten().cpu(), length=longest)
-            self._batch = flat.reshape(*indices.shape, longest).to(self.train_lengths.device)
+        self._batch = self._episodes(indices, longest)
         self._t0, self._state = t0, state
+
+    def _episodes(self, indices: torch.Tensor, length: int) -> TensorDictBase:
+        """Training episodes ``indices`` (any shape), padded or cut to ``length`` steps."""
+        if self.train_data is not None:
+            return self.train_data[indices][..., :length]
+        flat = self._train_set.episodes(indices.flatten().cpu(), length=length)
+        return flat.reshape(*indices.shape, length).to(self.train_lengths.device)
+
+    def _advance(self) -> None:
+        """Move every stream on by a chunk (a finished one to a fresh episode), or the batch."""
+        L = self.config.chunk_len
+        if not self._streams():
+            self._t0 += L
+            if self._t0 >= self._batch.shape[-1]:
+                self._batch = None
+            return
+        self._t0 = self._t0 + L
+        done = self._t0 >= self.train_lengths[self._batch_indices]
+        if bool(done.any()):
+            rows = done.nonzero(as_tuple=True)
+            self._batch_indices = torch.where(done, self._draw_episodes(), self._batch_indices)
+            self._batch[rows] = self._episodes(self._batch_indices[rows], self._batch.shape[-1])
+            self._t0 = torch.where(done, 0, self._t0)
 
     def _update(self) -> TensorDictBase:
         self.model.train()
@@ -286,9 +326,7 @@ class WorldModelTrainer:
         self.transitions_seen += int(chunk.get(MASK).sum())
         if self.model.policy_conditioned:
             self._state = losses.get("pcm")
-        self._t0 += self.config.chunk_len
-        if self._t0 >= self._batch.shape[-1]:
-            self._batch = None
+        self._advance()
         self.updates += 1
         return losses
 
@@ -465,7 +503,8 @@ class WorldModelTrainer:
         batch = self._batch_indices if self._batch is not None else None
         ranks = d.all_gather_object({
             "torch_rng": torch.get_rng_state(), "sampler_rng": self.generator.get_state(),
-            "batch_indices": batch, "encoder_state": None if state is None else state.cpu().to_dict(),
+            "batch_indices": batch, "t0": self._t0,
+            "encoder_state": None if state is None else state.cpu().to_dict(),
         })
         extra = {"distributed": {"world_size": d.world_size, "sampling": self.config.distributed_sampling,
                                  "ranks": ranks}}
@@ -527,16 +566,15 @@ class WorldModelTrainer:
         trainer.history = list(payload["history"])
         torch.set_rng_state(payload["torch_rng"])
         trainer.generator.set_state(payload["sampler_rng"])
-        idx, enc = payload["batch_indices"], payload["encoder_state"]
+        idx, t0, enc = payload["batch_indices"], payload["t0"], payload["encoder_state"]
         if trainer.dist is not None or "distributed" in payload:
-            idx, enc = trainer._restore_rank(payload, path)
+            idx, t0, enc = trainer._restore_rank(payload, path)
         if idx is not None:
-            trainer._set_batch(idx, payload["t0"],
-                               None if enc is None else TensorDict(enc, batch_size=list(idx.shape)))
+            trainer._set_batch(idx, t0, None if enc is None else TensorDict(enc, batch_size=list(idx.shape)))
         return trainer
 
     def _restore_rank(self, payload: dict, path) -> tuple:
-        """This rank's random streams and batch from a checkpoint; returns ``(indices, encoder state)``."""
+        """This rank's random streams and batch from a checkpoint; returns ``(indices, t0, encoder state)``."""
         saved = payload.get("distributed") or {"world_size": 1, "sampling": "shard", "ranks": None}
         world, rank = (1, 0) if self.dist is None else (self.dist.world_size, self.dist.rank)
         sampling = self.config.distributed_sampling
@@ -550,13 +588,13 @@ class WorldModelTrainer:
             mine = saved["ranks"][rank]
             torch.set_rng_state(mine["torch_rng"])
             self.generator.set_state(mine["sampler_rng"])
-            return mine["batch_indices"], mine["encoder_state"]
+            return mine["batch_indices"], mine.get("t0", payload["t0"]), mine["encoder_state"]
         # the whole batch's state (shard sampling, or one process): any number of ranks continues it
         if saved["ranks"] is not None and rank < len(saved["ranks"]):
             torch.set_rng_state(saved["ranks"][rank]["torch_rng"])
         elif rank > 0:
             torch.manual_seed(rank_seed(self.config.seed + self.updates, rank))
-        return payload["batch_indices"], payload["encoder_state"]
+        return payload["batch_indices"], payload["t0"], payload["encoder_state"]
 
 
 def _upgrade_optimizer_state(optimizer: torch.optim.Optimizer) -> None:
