@@ -100,6 +100,16 @@ def test_train_resume_continues_the_run(dataset_dir, tmp_path):
     assert payload["updates"] == 40
 
 
+def test_train_takes_the_batch_composition_and_schedule(dataset_dir, tmp_path):
+    out = tmp_path / "m.pt"
+    assert main(["train", "--data", str(dataset_dir), "--out", str(out), *TINY_TRAIN,
+                 "--batch-composition", "streams", "--lr-schedule", "cosine"]) == 0
+    payload = torch.load(tmp_path / "m" / "last.pt", weights_only=True)
+    config = payload["trainer_config"]
+    assert (config["batch_composition"], config["lr_schedule"]) == ("streams", "cosine")
+    assert payload["t0"].shape == (config["batch_episodes"],)  # one position per stream
+
+
 def test_true_value_writes_json(tmp_path):
     out = tmp_path / "truth.json"
     assert main(["true-value", "--env", "Hopper-v5", "--policy", "zero", "--episodes", "2",

@@ -105,16 +105,19 @@ def test_streams_read_more_real_steps_per_update_than_whole_episodes(data):
     assert seen("streams") > 1.3 * seen("episodes")
 
 
-@pytest.mark.parametrize("ensemble_size", [1, 2])
-def test_a_streams_run_resumes_exactly(data, tmp_path, ensemble_size):
+@pytest.mark.parametrize("ensemble_size, schedule", [(1, "cosine"), (2, "constant")])
+def test_a_streams_run_resumes_exactly(data, tmp_path, ensemble_size, schedule):
     def trainer(out, **kw):
         torch.manual_seed(3)
         return WorldModelTrainer(build_model(data, ensemble_size=ensemble_size, **SMALL), data,
-                                 config(seed=3, checkpoint_every=13, bootstrap=ensemble_size > 1, **kw), out_dir=out)
+                                 config(seed=3, checkpoint_every=13, bootstrap=ensemble_size > 1,
+                                        lr_schedule=schedule, **kw), out_dir=out)
 
     full = trainer(tmp_path / "full", max_updates=30).fit()
-    trainer(tmp_path / "part", max_updates=13).fit()
-    resumed = WorldModelTrainer.resume(tmp_path / "part" / "last.pt", data, max_updates=30)
+    part = trainer(tmp_path / "part", max_updates=30, max_time_s=0.2)  # stops early; its schedule is 30 updates'
+    part.fit()
+    assert 0 < part.updates < 30
+    resumed = WorldModelTrainer.resume(tmp_path / "part" / "last.pt", data, max_time_s=None)
     assert resumed._t0.shape == ((4,) if ensemble_size == 1 else (2, 4))
     for key, value in resumed.fit().state_dict().items():
         torch.testing.assert_close(value, full.state_dict()[key], rtol=0, atol=0)
@@ -123,3 +126,13 @@ def test_a_streams_run_resumes_exactly(data, tmp_path, ensemble_size):
 def test_an_unknown_composition_is_refused():
     with pytest.raises(ValueError, match="batch_composition must be one of"):
         TrainingConfig(batch_composition="windows")
+
+
+def test_the_cosine_schedule_sets_every_updates_learning_rate(data):
+    trainer = WorldModelTrainer(build_model(data, **SMALL), data, config(max_updates=20, lr_schedule="cosine"))
+    rates = []
+    step = trainer.optimizer.step
+    trainer.optimizer.step = lambda: (rates.append(trainer.optimizer.param_groups[0]["lr"]), step())
+    trainer.fit()
+    assert rates == [trainer.config.learning_rate(u) for u in range(20)]
+    assert rates[0] == pytest.approx(1e-3) and rates[-1] == pytest.approx(1e-4, rel=0.1)

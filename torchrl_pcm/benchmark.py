@@ -46,6 +46,7 @@ from torchrl_pcm.evaluation.true_value import true_value
 from torchrl_pcm.keys import DEFAULT_GAMMA
 from torchrl_pcm.metrics import absolute_error, summarize
 from torchrl_pcm.reporting import write_json
+from torchrl_pcm.training.config import TrainingConfig
 
 __all__ = ["BenchmarkConfig", "behaviour_values", "run_benchmark"]
 
@@ -86,6 +87,7 @@ class BenchmarkConfig:
         confidence: level of the reported intervals (coverage is measured at this level).
         selection_metric: the holdout score that picks each model's kept weights (see
             :class:`~torchrl_pcm.training.TrainingConfig`).
+        batch_composition, lr_schedule: as in :class:`~torchrl_pcm.training.TrainingConfig`.
         num_rollouts, eval_max_steps, gamma: OPE settings (``evaluate(num_rollouts=,
             max_steps=eval_max_steps)``); ``eval_max_steps=None`` uses ``max_steps``. The true
             values are measured over the same number of steps (:attr:`eval_steps`). The old
@@ -125,6 +127,8 @@ class BenchmarkConfig:
     bootstrap: bool = False
     confidence: float = 0.9
     selection_metric: str = "dynamics_mse"
+    batch_composition: str = TrainingConfig.batch_composition
+    lr_schedule: str = TrainingConfig.lr_schedule
     num_rollouts: int = 10
     eval_max_steps: int | None = None
     gamma: float = DEFAULT_GAMMA
@@ -263,6 +267,7 @@ def _train(c: BenchmarkConfig, dataset: TrajectoryDataset, kind: str, seed: int,
     model = build_model(dataset, policy_conditioned=kind == "PCM", **{"ensemble_size": c.ensemble_size, **c.model})
     config = TrainingConfig(
         bootstrap=c.bootstrap, selection_metric=c.selection_metric,
+        batch_composition=c.batch_composition, lr_schedule=c.lr_schedule,
         max_updates=c.max_updates, max_time_s=c.max_time_s, seed=seed, batch_episodes=c.batch_episodes,
         lr=c.lr, action_weight=c.action_weight if kind == "PCM" else 0.0,
         eval_every=c.eval_every or max(1, min(200, c.max_updates // 4)), patience=c.patience or 10**6,

@@ -206,7 +206,8 @@ def _train(args, run_dir: Path, ctx) -> None:
         chunk_len=args.chunk_len, max_time_s=args.max_time, eval_every=args.eval_every,
         patience=args.patience, action_weight=args.action_weight, checkpoint_every=args.checkpoint_every,
         num_elites=args.num_elites, bootstrap=args.bootstrap or None, selection_metric=args.selection_metric,
-        distributed_sampling=args.distributed_sampling,
+        distributed_sampling=args.distributed_sampling, batch_composition=args.batch_composition,
+        lr_schedule=args.lr_schedule,
     ).items() if v is not None}
     progress = not args.quiet and main
     if args.resume:
@@ -370,8 +371,8 @@ def cmd_benchmark(args) -> None:
         max_updates=args.max_updates, max_time_s=args.max_time_s, action_weight=args.action_weight,
         num_rollouts=args.num_rollouts, eval_max_steps=args.eval_max_steps, gamma=args.gamma,
         fqe_steps=args.fqe_steps, ensemble_size=args.ensemble_size, bootstrap=args.bootstrap,
-        selection_metric=args.selection_metric,
-        out_dir=args.out, reuse_dir=args.reuse,
+        selection_metric=args.selection_metric, batch_composition=args.batch_composition,
+        lr_schedule=args.lr_schedule, out_dir=args.out, reuse_dir=args.reuse,
     )
     # None: not given (0 and 0.0 are values, e.g. --action-weight 0)
     overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in fields.items() if v is not None}

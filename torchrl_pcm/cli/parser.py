@@ -70,6 +70,18 @@ def _add_policy_args(p, help_: str) -> None:
                         "(spec syntax below; MODULE is imported: your own code)")
 
 
+def _add_batch_args(p) -> None:
+    """How batches are made and the learning-rate schedule: ``train`` and ``benchmark``."""
+    from torchrl_pcm.training.config import BATCH_COMPOSITIONS, LR_SCHEDULES, TrainingConfig
+
+    p.add_argument("--batch-composition", choices=BATCH_COMPOSITIONS, default=None,
+                   help="whole random episodes read together, or independent episode streams that move "
+                        f"to a fresh episode when theirs ends (default {TrainingConfig.batch_composition})")
+    p.add_argument("--lr-schedule", choices=LR_SCHEDULES, default=None,
+                   help=f"constant, or a half cosine down to lr/10 at --max-updates "
+                        f"(default {TrainingConfig.lr_schedule})")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from torchrl_pcm.training.config import SELECTION_METRICS
 
@@ -137,6 +149,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ensembles: each member trains on its own bootstrap resample of episodes")
     p.add_argument("--selection-metric", choices=SELECTION_METRICS, default=None,
                    help="holdout score that picks each model's kept weights (default dynamics_mse)")
+    _add_batch_args(p)
     p.add_argument("--out", default=None, help="output directory")
     p.add_argument("--reuse", default=None, metavar="DIR", help="reuse the dataset and true values of this run")
 
@@ -199,6 +212,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ensembles: keep the best N members by holdout error (default: all)")
     p.add_argument("--selection-metric", choices=SELECTION_METRICS, default=None,
                    help="holdout score for early stopping and the kept weights (default dynamics_mse)")
+    _add_batch_args(p)
     p.add_argument("--logger", choices=["csv", "wandb", "tensorboard", "none"], default="csv",
                    help="metrics logger; wandb runs offline unless WANDB_MODE says otherwise")
     p.add_argument("--run-dir", default=None, help="checkpoints and logs (default: OUT without suffix)")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 from torchrl.record.loggers import Logger
 
@@ -15,6 +16,7 @@ SELECTION_METRICS = ("dynamics_mse", "replay_return_error", "replay_mse")
 _SAMPLINGS = ("independent", "shard")
 #: how a batch is made of episodes (see TrainingConfig.batch_composition)
 BATCH_COMPOSITIONS = ("episodes", "streams")
+LR_SCHEDULES = ("constant", "cosine")
 
 
 @dataclasses.dataclass
@@ -69,6 +71,8 @@ class TrainingConfig:
             and positions and carries little padding. Streams start at a random chunk of their
             first episode, with the encoder state computed from that episode's start, so z_t
             always depends on the whole history either way.
+        lr_schedule: ``"constant"``, or ``"cosine"``: from ``lr`` at the first update down to
+            ``lr / 10`` at ``max_updates`` along a half cosine (:meth:`learning_rate`).
 
     Examples:
         >>> TrainingConfig(max_updates=100, lr=3e-4).max_updates
@@ -99,11 +103,25 @@ class TrainingConfig:
     selection_metric: str = "dynamics_mse"
     distributed_sampling: str = "independent"
     batch_composition: str = "episodes"
+    lr_schedule: str = "constant"
 
     @classmethod
     def gpu(cls, **overrides) -> TrainingConfig:
         """A larger budget for a GPU: the paper's lr and far more updates."""
         return cls(**{"lr": 3e-4, "max_updates": 100_000, "eval_every": 1000, "patience": 20, **overrides})
+
+    def learning_rate(self, updates: int) -> float:
+        """The learning rate of the update after ``updates`` updates.
+
+        Examples:
+            >>> c = TrainingConfig(lr=1e-3, max_updates=100, lr_schedule="cosine")
+            >>> [round(c.learning_rate(u), 6) for u in (0, 50, 100)]
+            [0.001, 0.00055, 0.0001]
+        """
+        if self.lr_schedule == "constant":
+            return self.lr
+        progress = min(updates / self.max_updates, 1.0)
+        return self.lr * (0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * progress)))
 
     def __post_init__(self):
         if not isinstance(self.logger, Logger) and self.logger not in _LOGGERS:
@@ -123,5 +141,7 @@ class TrainingConfig:
         if self.batch_composition not in BATCH_COMPOSITIONS:
             raise ValueError(f"TrainingConfig.batch_composition must be one of {BATCH_COMPOSITIONS}, "
                              f"got {self.batch_composition!r}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"TrainingConfig.lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
         if not 0.0 < self.holdout_fraction < 1.0:
             raise ValueError(f"holdout_fraction must be in (0, 1), got {self.holdout_fraction}")

@@ -318,6 +318,8 @@ class WorldModelTrainer:
                 "check the data for extreme values"
             )
         self.optimizer.zero_grad(set_to_none=True)
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.config.learning_rate(self.updates)
         loss.backward()
         if self.config.grad_clip:
             torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.config.grad_clip)
