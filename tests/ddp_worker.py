@@ -49,7 +49,8 @@ def main(data_dir: str, out: str) -> None:
         torch.save(model.state_dict(), out / f"{name}{suffix}.pt")
 
     # shard sampling: the single-process run's batches split over the ranks
-    for name, K, kw in (("shard", 1, {}), ("shard_ensemble", 2, {"bootstrap": True})):
+    for name, K, kw in (("shard", 1, {}), ("shard_ensemble", 2, {"bootstrap": True}),
+                        ("shard_streams", 1, {"batch_composition": "streams"})):
         trainer = WorldModelTrainer(model_for(data, K), data, config(distributed_sampling="shard", **kw),
                                     distributed=ctx)
         save(name, trainer.fit())
@@ -63,6 +64,14 @@ def main(data_dir: str, out: str) -> None:
     resumed = WorldModelTrainer.resume(out / "independent_half" / "last.pt", data, distributed=ctx,
                                        max_updates=UPDATES)
     save("independent_resumed", resumed.fit())
+    # the same with streams: each rank's streams (positions included) resume where they were
+    streams = {"batch_composition": "streams"}
+    save("independent_streams", WorldModelTrainer(model_for(data), data, config(**streams), distributed=ctx).fit())
+    WorldModelTrainer(model_for(data), data, config(max_updates=HALF, **streams),
+                      out_dir=out / "independent_streams_half", distributed=ctx).fit()
+    resumed = WorldModelTrainer.resume(out / "independent_streams_half" / "last.pt", data, distributed=ctx,
+                                       max_updates=UPDATES)
+    save("independent_streams_resumed", resumed.fit())
     # the command line, as torchrun runs it, memory-mapped, then resumed from its checkpoint
     train = ["train", "--data", data_dir, "--out", str(out / "cli.pt"), "--distributed", "--mmap",
              "--batch-episodes", "4", "--chunk-len", "16", "--eval-every", "4", "--checkpoint-every", "4",

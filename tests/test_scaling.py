@@ -173,7 +173,8 @@ def _one_process(data, ensemble_size=1, **kw):
     return trainer.fit().state_dict()
 
 
-@pytest.mark.parametrize("name, ensemble_size, kw", [("shard", 1, {}), ("shard_ensemble", 2, {"bootstrap": True})])
+@pytest.mark.parametrize("name, ensemble_size, kw", [("shard", 1, {}), ("shard_ensemble", 2, {"bootstrap": True}),
+                                                      ("shard_streams", 1, {"batch_composition": "streams"})])
 def test_two_processes_match_one_process(ddp_run, dataset, name, ensemble_size, kw):
     assert_same(_weights(ddp_run, name), _one_process(dataset, ensemble_size, **kw), atol=DDP_ATOL)
 
@@ -194,6 +195,13 @@ def test_independent_sampling_resumes_exactly_with_two_processes(ddp_run, datase
     assert not torch.equal(whole["dynamics.input_layer.weight"], _weights(ddp_run, "shard")["dynamics.input_layer.weight"])
     with pytest.raises(ValueError, match="torchrun --nproc_per_node 2"):
         WorldModelTrainer.resume(ddp_run / "independent_half" / "last.pt", dataset, out_dir=ddp_run / "x")
+
+
+def test_independent_streams_resume_exactly_with_two_processes(ddp_run):
+    whole = _weights(ddp_run, "independent_streams")
+    assert_same(_weights(ddp_run, "independent_streams_resumed"), whole)
+    assert not torch.equal(whole["dynamics.input_layer.weight"],
+                           _weights(ddp_run, "independent")["dynamics.input_layer.weight"])
 
 
 def test_torchrun_command_line_trains_memmapped_and_resumes(ddp_run):

@@ -150,9 +150,6 @@ class WorldModelTrainer:
         if c.batch_episodes < d.world_size:
             raise ValueError(f"TrainingConfig.batch_episodes={c.batch_episodes} is smaller than the "
                              f"{d.world_size} processes: every rank needs at least one episode per batch")
-        if c.distributed_sampling == "shard" and self._streams():
-            raise ValueError("TrainingConfig(batch_composition='streams') draws each rank's streams from its "
-                             "own random stream: use distributed_sampling='independent' with it")
         if c.distributed_sampling == "independent" and d.rank > 0:
             # after the member pools, which every rank shares: from here on, each rank's own stream
             self.generator.manual_seed(rank_seed(c.seed, d.rank))
@@ -244,11 +241,11 @@ class WorldModelTrainer:
             idx = self._draw_episodes()
             if self._streams():
                 self._set_batch(idx, start_positions(self.train_lengths[idx], c.chunk_len, self.generator))
-                self._state = burn_in_state(self.model, self._batch, self._t0, c.chunk_len)
+                self._state = burn_in_state(self.model, self._batch, self._mine(self._t0), c.chunk_len)
             else:
                 self._set_batch(idx)
         if self._streams():
-            chunk = stream_chunk(self._batch, self._t0, c.chunk_len)
+            chunk = stream_chunk(self._batch, self._mine(self._t0), c.chunk_len)
         else:
             chunk = self._batch[..., self._t0:self._t0 + c.chunk_len]
         if self._state is not None:  # the loss reads the carried state at step 0 (a free view)
@@ -294,10 +291,14 @@ class WorldModelTrainer:
         self._t0 = self._t0 + L
         done = self._t0 >= self.train_lengths[self._batch_indices]
         if bool(done.any()):
-            rows = done.nonzero(as_tuple=True)
             self._batch_indices = torch.where(done, self._draw_episodes(), self._batch_indices)
-            self._batch[rows] = self._episodes(self._batch_indices[rows], self._batch.shape[-1])
             self._t0 = torch.where(done, 0, self._t0)
+            rows = self._mine(done).nonzero(as_tuple=True)
+            self._batch[rows] = self._episodes(self._mine(self._batch_indices)[rows], self._batch.shape[-1])
+
+    def _mine(self, whole: torch.Tensor) -> torch.Tensor:
+        """This rank's rows of a whole-batch tensor (shard sampling), else the tensor itself."""
+        return self.dist.shard(whole) if self._sharded() else whole
 
     def _update(self) -> TensorDictBase:
         self.model.train()
