@@ -16,7 +16,8 @@ import torch
 #: the test's settings: a tiny model without dropout (dropout masks differ between a batch
 #: split over ranks and the whole batch in one process, nothing else does)
 MODEL = dict(hidden_size=32, encoder_hidden_size=16, embedding_size=8, decoder_hidden_size=32, dropout=0.0)
-CONFIG = dict(batch_episodes=6, chunk_len=16, eval_every=6, logger=None, progress=False, seed=5)
+CONFIG = dict(batch_episodes=6, chunk_len=16, eval_every=6, logger=None, progress=False, seed=5,
+              batch_composition="episodes")
 UPDATES, HALF = 16, 8
 
 

@@ -102,7 +102,7 @@ class TrainingConfig:
     num_elites: int | None = None
     selection_metric: str = "dynamics_mse"
     distributed_sampling: str = "independent"
-    batch_composition: str = "episodes"
+    batch_composition: str = "streams"
     lr_schedule: str = "constant"
 
     @classmethod
