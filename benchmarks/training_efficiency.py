@@ -127,8 +127,31 @@ def report(args) -> None:
             print(f"| {setting} | {method} | {len(rows)} | {mark} | {np.mean([m['cpu_s'] for _, m in rows]):.0f} | "
                   f"{cell(best, '.4f')} | {cell([m['absolute_error'] for _, m in rows])} | "
                   f"{cell([m['spearman'] for _, m in rows])} | {cell([m['regret@1'] for _, m in rows])} |")
+    _time_to_reach(groups, args.reference)
     _plot(groups, args.out / "efficiency.png")
     print(f"\nplot: {args.out / 'efficiency.png'}")
+
+
+def _time_to_reach(groups: dict, reference: str) -> None:
+    """CPU-seconds each setting needs to reach the reference's best holdout MSE at each of its marks,
+    seed by seed (the same seed: the same holdout episodes)."""
+    print(f"\nCPU-seconds to reach the best holdout MSE of `{reference}` at its marks (same seed):\n")
+    print("| method | setting | seed | reference updates | reference CPU-s | setting's CPU-s | ratio |")
+    print("|---|---|---|---|---|---|---|")
+    for (setting, method), rs in sorted(groups.items()):
+        refs = {r["seed"]: r for r in groups.get((reference, method), [])}
+        if setting == reference or not refs:
+            continue
+        for r in sorted(rs, key=lambda r: r["seed"]):
+            ref = refs.get(r["seed"])
+            if ref is None:
+                continue
+            for mark in sorted({m["updates"] for m in ref["marks"]}):
+                seen = [h for h in ref["history"] if h["updates"] <= mark]
+                level, ref_cpu = min(h["holdout_mse"] for h in seen), seen[-1]["cpu_s"]
+                reached = next((h["cpu_s"] for h in r["history"] if h["holdout_mse"] <= level), None)
+                print(f"| {method} | {setting} | {r['seed']} | {mark} | {ref_cpu:.0f} | "
+                      + (f"{reached:.0f} | {ref_cpu / reached:.2f}x |" if reached else "not reached | - |"))
 
 
 def _plot(groups: dict, path: Path) -> None:
@@ -176,6 +199,7 @@ def main():
     t.add_argument("--threads", type=int, default=1)
     r = sub.add_parser("report")
     r.add_argument("out", type=Path)
+    r.add_argument("--reference", default="episodes", help="the setting the others are timed against")
     args = parser.parse_args()
     if args.command == "train":
         torch.set_num_threads(args.threads)

@@ -24,9 +24,9 @@ class TrainingConfig:
     """Optimisation settings. The defaults suit a 2-core CPU: about 10 minutes for 200k transitions.
 
     The paper trains with lr 1e-4 for tens of thousands of epochs; on a CPU that is out of reach,
-    so the default uses lr 1e-3 with early stopping: 4500 updates of 32 episodes x 50 steps (7.2M
-    transitions, about 36 passes over 200k) at the measured ~12k transitions/s of the paper's
-    architecture on one thread (``benchmarks/training_speed.py``). :meth:`gpu` gives a
+    so the default uses lr 1e-3 with early stopping: 4500 updates of 32 episode streams x 50
+    steps (7.2M transitions, about 36 passes over 200k) at the measured ~12k transitions/s of the
+    paper's architecture on one thread (``benchmarks/training_speed.py``). :meth:`gpu` gives a
     larger-budget setting.
 
     Args:

@@ -37,8 +37,10 @@ TRAINER_FORMAT = "torchrl-pcm/trainer"
 class WorldModelTrainer:
     """Fits a :class:`PolicyConditionedWorldModel` to a trajectory dataset.
 
-    Each batch holds ``batch_episodes`` whole episodes, consumed from their first step in chunks of
-    ``chunk_len``; the detached encoder state is carried from chunk to chunk (truncated BPTT).
+    Each batch has ``batch_episodes`` rows, each an episode stream read in chunks of ``chunk_len``
+    that moves to a fresh random episode when its own ends (:mod:`~torchrl_pcm.training.streams`;
+    ``batch_composition="episodes"``: whole episodes read together from their first step); the
+    detached encoder state is carried from chunk to chunk (truncated BPTT).
     The holdout dynamics MSE (normalised units) drives early stopping, and the best weights are
     restored at the end.
 
