@@ -86,3 +86,19 @@ def test_a_missing_estimate_is_named():
     with pytest.raises(ValueError, match="hopper_ars_160"):
         plot_estimates(TRUTH, {"PCM": {n: e for n, e in _estimates(PCM).items() if n != "hopper_ars_160"}},
                        "unused.png")
+
+
+def test_benchmark_table_sets_imagined_against_real_episode_lengths():
+    from torchrl_pcm.reporting import benchmark_table
+
+    truth = {n: {"value": v, "stderr": 0.5, "mean_length": L} for n, v, L in [("a", 1.0, 1000.0), ("b", 2.0, 40.0)]}
+    def est(L1, L2):
+        return {"a": {"value": 1.5, "stderr": 0.1, "mean_length": L1}, "b": {"value": 2.5, "stderr": 0.2, "mean_length": L2}}
+    details = {"PCM": {0: est(300.0, 35.0), 1: est(500.0, 45.0)},
+               "FQE": {0: est(0.0, 0.0), 1: est(0.0, 0.0)}}  # no rollouts: no lengths
+    summary = {m: {k: {"mean": 0.5, "seed_std": 0.0, "bootstrap_std": 0.0}
+                   for k in ("absolute_error", "rank_correlation", "regret@1")} for m in details}
+    table = benchmark_table({"true_values": truth, "estimate_details": details, "summary": summary})
+    assert "| policy | real episode length | PCM imagined length |" in table
+    assert "| a | 1000 | 400 |" in table and "| b | 40 | 40 |" in table
+    assert "FQE imagined" not in table

@@ -150,7 +150,7 @@ def benchmark_table(results: Mapping) -> str:
         for m in methods:
             s = next(iter(results["metrics"][m].values()))
             lines.append(f"| {m} | " + " | ".join(f"{s[k]:.3f} ± {s[k + '_std']:.3f}" for k in metrics) + " |")
-        return "\n".join(lines)
+        return "\n".join(lines + _length_table(truth, details))
     lines += ["| policy | true value | " + " | ".join(f"{m} (mean ± std over seeds)" for m in methods) + " |",
               "|---|---|" + "---|" * len(methods)]
     for n in names:
@@ -174,7 +174,28 @@ def benchmark_table(results: Mapping) -> str:
             lines.append(f"| {m} | {cal['coverage']:.2f} ({', '.join(f'{x:.2f}' for x in cal['coverage_per_seed'])}) "
                          f"| {cal['width']:.2f} | {cal['member_absolute_error']:.3f} | "
                          f"{cal['member_error_correlation']:.2f} |")
-    return "\n".join(lines)
+    return "\n".join(lines + _length_table(truth, details))
+
+
+def _length_table(truth: Mapping, details: Mapping) -> list[str]:
+    """Real against imagined mean episode lengths per target (rollout methods only), as lines.
+
+    Imagined episodes that end far earlier than real ones point at compounding model error
+    reaching the termination rule (terminating tasks such as Hopper).
+    """
+    names = list(truth)
+    if any("mean_length" not in truth[n] for n in names):
+        return []
+    rollout = [m for m, by_seed in details.items()
+               if all(by_name[n].get("mean_length", 0) > 0 for by_name in by_seed.values() for n in names)]
+    if not rollout:
+        return []
+    lines = ["", "| policy | real episode length | " + " | ".join(f"{m} imagined length" for m in rollout) + " |",
+             "|---|---|" + "---|" * len(rollout)]
+    for n in names:
+        cells = [f"{np.mean([by_name[n]['mean_length'] for by_name in details[m].values()]):.0f}" for m in rollout]
+        lines.append(f"| {n} | {truth[n]['mean_length']:.0f} | " + " | ".join(cells) + " |")
+    return lines
 
 
 _MARKERS = "osD^vP*X"
