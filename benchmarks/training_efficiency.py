@@ -34,6 +34,11 @@ from torchrl_pcm.metrics import absolute_error, rank_correlation, regret_at_k
 from torchrl_pcm.training import TrainingConfig, WorldModelTrainer, build_model
 
 
+def _pairs(items: list[str]) -> dict:
+    """``["a=1", "b=x"]`` -> ``{"a": 1, "b": "x"}``."""
+    return {k: _value(v) for k, v in (kv.split("=", 1) for kv in items)}
+
+
 def _value(text: str):
     for cast in (int, float):
         try:
@@ -64,8 +69,8 @@ def train(args) -> None:
     names = settings["targets"]
     true_v = [truth["values"][n]["value"] for n in names]
     dataset = TrajectoryDataset.load(run / "data")
-    overrides = dict(kv.split("=", 1) for kv in args.set)
-    overrides = {k: _value(v) for k, v in overrides.items()}
+    overrides = _pairs(args.set)
+    model_overrides = {**CPU_MODEL, **_pairs(args.model)}
     max_updates = overrides.setdefault("max_updates", 5000)
     marks = sorted({m for m in args.marks if m <= max_updates} | {max_updates})
     args.out.mkdir(parents=True, exist_ok=True)
@@ -76,7 +81,7 @@ def train(args) -> None:
                 print(f"{path} exists; skipped", flush=True)
                 continue
             torch.manual_seed(seed)
-            model = build_model(dataset, policy_conditioned=method == "PCM", **CPU_MODEL)
+            model = build_model(dataset, policy_conditioned=method == "PCM", **model_overrides)
             config = TrainingConfig(**{"eval_every": args.eval_every, "patience": 10**6, "seed": seed,
                                        "logger": None, "progress": False, "checkpoint_every": 0,
                                        "action_weight": 0.01 if method == "PCM" else 0.0, **overrides})
@@ -98,6 +103,7 @@ def train(args) -> None:
                                  "regret@1": regret_at_k(true_v, values, k=1),
                                  "mean_length": [est[n].mean_length for n in names]})
             record = {"setting": args.setting, "method": method, "seed": seed, "overrides": overrides,
+                      "model": model_overrides,
                       "wall_s": wall, "history": trainer.history, "marks": at_marks,
                       "targets": names, "true_values": true_v,
                       "true_lengths": [truth["values"][n].get("mean_length") for n in names]}
@@ -192,6 +198,8 @@ def main():
     t.add_argument("--out", type=Path, required=True)
     t.add_argument("--setting", required=True, help="a name for these TrainingConfig overrides")
     t.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE", help="TrainingConfig overrides")
+    t.add_argument("--model", nargs="*", default=[], metavar="FIELD=VALUE",
+                   help="WorldModelConfig overrides of the CPU sizes (e.g. encoder_layers=1)")
     t.add_argument("--methods", nargs="+", default=["PCM", "PAM"])
     t.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     t.add_argument("--eval-every", type=int, default=250)
