@@ -188,7 +188,9 @@ def test_format_1_fixtures_give_the_predictions_they_were_saved_with():
             for t in range(7):
                 nxt, rew, state, term = model.predict_step(e["obs"][:, t], e["action"][:, t], state)
                 steps.append(torch.cat([nxt, rew] + ([term] if term is not None else []), -1))
-        torch.testing.assert_close(torch.stack(steps, 1), e["steps"], rtol=0, atol=0)
+        # float32 rounding differs between CPUs (the fixture was saved on an Intel one, AMX); a
+        # misread weight or a changed layer moves the predictions by far more than 1e-5
+        torch.testing.assert_close(torch.stack(steps, 1), e["steps"], rtol=1e-5, atol=1e-5)
 
 
 def test_training_keeps_per_member_best_weights_and_elites(tmp_path):
@@ -203,7 +205,7 @@ def test_training_keeps_per_member_best_weights_and_elites(tmp_path):
     config = TrainingConfig(max_updates=12, eval_every=4, batch_episodes=3, chunk_len=20, logger=None,
                             progress=False, bootstrap=True, num_elites=2)
     trainer = WorldModelTrainer(model, data, config, out_dir=tmp_path)
-    assert not torch.equal(trainer.member_pools[0], trainer.member_pools[1])
+    assert not torch.equal(trainer.batches.member_pools[0], trainer.batches.member_pools[1])
     best = trainer.fit()
     scores = trainer.member_scores
     assert best.ensemble_size == 2 and trainer.elites == sorted(torch.argsort(scores)[:2].tolist())
@@ -214,7 +216,7 @@ def test_training_keeps_per_member_best_weights_and_elites(tmp_path):
     torch.testing.assert_close(check.member_holdout_errors(), scores, rtol=1e-5, atol=1e-6)
     resumed = WorldModelTrainer.resume(tmp_path / "last.pt", data, max_updates=16)
     assert resumed.updates == 12
-    assert resumed._batch_indices is None or resumed._batch_indices.shape[0] == 3  # [K, B] batches
+    assert resumed.batches.indices is None or resumed.batches.indices.shape[0] == 3  # [K, B] batches
     resumed.fit()
     assert resumed.updates == 16
 

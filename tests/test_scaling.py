@@ -132,7 +132,7 @@ def test_training_from_memmap_gives_the_same_weights(dataset, saved, ensemble_si
     mm = TrajectoryDataset.load(saved, mmap=True)
     ref_trainer, ref = _train(dataset, ensemble_size, **kw)
     trainer, model = _train(mm, ensemble_size, **kw)
-    assert trainer.train_data is None  # nothing padded whole: every batch gathered its episodes
+    assert trainer.batches.data is None  # nothing padded whole: every batch gathered its episodes
     def scores(history):  # every entry but the CPU time it took
         return [{k: v for k, v in h.items() if k != "cpu_s"} for h in history]
 

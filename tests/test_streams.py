@@ -40,12 +40,12 @@ def test_chunks_are_their_streams_slices_and_the_carried_state_is_exact(data):
     torch.manual_seed(0)
     model = build_model(data, **SMALL)
     trainer = WorldModelTrainer(model, data, config(lr=0.0))  # fixed weights: states comparable
-    episodes = trainer.train_data
-    lengths = trainer.train_lengths
+    batches = trainer.batches
+    episodes, lengths = batches.data, batches.lengths
     seen_positions, switched = set(), 0
     for _ in range(40):
-        chunk = trainer._next_chunk()
-        idx, t0 = trainer._batch_indices.clone(), trainer._t0.clone()
+        chunk = batches.next_chunk()
+        idx, t0 = batches.indices.clone(), batches.positions.clone()
         for row in range(len(idx)):
             ep, pos = episodes[idx[row]], int(t0[row])
             assert pos % 10 == 0 and pos < lengths[idx[row]]
@@ -59,11 +59,10 @@ def test_chunks_are_their_streams_slices_and_the_carried_state_is_exact(data):
                 torch.testing.assert_close(chunk["pcm", "hidden"][row, 0], ref["hidden"], rtol=1e-5, atol=1e-6)
             seen_positions.add(pos)
         losses = trainer.loss(chunk)
-        trainer._state = losses.get("pcm")
-        before = trainer._batch_indices.clone()
-        trainer._advance()
-        switched += int((trainer._t0 == 0).sum())
-        assert torch.equal(trainer._batch_indices[trainer._t0 > 0], before[trainer._t0 > 0])
+        before = batches.indices.clone()
+        batches.advance(losses.get("pcm"))
+        switched += int((batches.positions == 0).sum())
+        assert torch.equal(batches.indices[batches.positions > 0], before[batches.positions > 0])
     assert switched > 4 and len(seen_positions) > 3  # streams moved on, at mixed positions
 
 
@@ -118,7 +117,7 @@ def test_a_streams_run_resumes_exactly(data, tmp_path, ensemble_size, schedule):
     part.fit()
     assert 0 < part.updates < 30
     resumed = WorldModelTrainer.resume(tmp_path / "part" / "last.pt", data, max_time_s=None)
-    assert resumed._t0.shape == ((4,) if ensemble_size == 1 else (2, 4))
+    assert resumed.batches.positions.shape == ((4,) if ensemble_size == 1 else (2, 4))
     for key, value in resumed.fit().state_dict().items():
         torch.testing.assert_close(value, full.state_dict()[key], rtol=0, atol=0)
 

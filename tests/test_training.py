@@ -84,7 +84,7 @@ def test_resume_gives_the_same_result_as_an_uninterrupted_run(hopper_data, tmp_p
     first = WorldModelTrainer(build_model(hopper_data, **SMALL), hopper_data, quiet(**{**cfg, "max_updates": 25}),
                     out_dir=tmp_path / "part")
     first.fit()
-    assert first._batch is not None  # really interrupted mid-episode
+    assert first.batches.batch is not None  # really interrupted mid-episode
     resumed = WorldModelTrainer.resume(tmp_path / "part" / "last.pt", hopper_data, max_updates=50)
     assert resumed.updates == 25
     model = resumed.fit()

@@ -1,8 +1,8 @@
 """Training a world model: :func:`train` builds one sized to the data and fits it.
 
 :class:`~torchrl_pcm.training.trainer.WorldModelTrainer` is the fit loop (truncated BPTT over
-whole episodes, holdout early stopping, checkpoints, logging) and
-:class:`~torchrl_pcm.training.config.TrainingConfig` its settings.
+the chunks of :mod:`~torchrl_pcm.training.batches`, holdout early stopping, checkpoints, logging)
+and :class:`~torchrl_pcm.training.config.TrainingConfig` its settings.
 """
 
 from __future__ import annotations

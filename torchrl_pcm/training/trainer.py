@@ -1,4 +1,5 @@
-"""The fit loop: truncated BPTT over whole episodes, holdout early stopping, checkpoints, logging."""
+"""The fit loop: truncated BPTT over the chunks of :mod:`~torchrl_pcm.training.batches`, holdout early
+stopping, checkpoints, logging."""
 
 from __future__ import annotations
 
@@ -23,9 +24,9 @@ from torchrl_pcm.data.memmap import MemmapTrajectoryDataset
 from torchrl_pcm.fileio import atomic_torch_save, read_checkpoint
 from torchrl_pcm.keys import MASK
 from torchrl_pcm.objectives import PCMLoss, total_loss
+from torchrl_pcm.training.batches import TrainingBatches
 from torchrl_pcm.training.config import TrainingConfig
 from torchrl_pcm.training.distributed import init_distributed, rank_seed
-from torchrl_pcm.training.streams import burn_in_state, start_positions, stream_chunk
 from torchrl_pcm.training.validation import replay_errors
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
@@ -103,29 +104,21 @@ class WorldModelTrainer:
         self.loss = PCMLoss(model, action_weight=config.action_weight, dynamics_loss=config.dynamics_loss)
         self.optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
         train_set, holdout_set = dataset.split(config.holdout_fraction, seed=config.seed)
-        device = next(model.parameters()).device
-        if isinstance(train_set, MemmapTrajectoryDataset):
-            # larger than memory, maybe: every batch gathers its own episodes from the files
-            self.train_data = self.holdout_data = None
-            self._train_set, self._holdout_set = train_set, holdout_set
-            self.train_lengths = train_set.episode_lengths.to(device)
+        self.device = next(model.parameters()).device
+        if isinstance(holdout_set, MemmapTrajectoryDataset):
+            # larger than memory, maybe: every evaluation gathers its batches from the files
+            self.holdout_data, self._holdout_set = None, holdout_set
         else:
-            # padded once, so sampling a batch is a single index operation
-            self.train_data = train_set.episodes(range(train_set.num_episodes)).to(device)
-            self.holdout_data = holdout_set.episodes(range(holdout_set.num_episodes)).to(device)
-            self.train_lengths = self.train_data.get(MASK).sum(-1)
-            self._train_set = self._holdout_set = None
+            self.holdout_data = holdout_set.episodes(range(holdout_set.num_episodes)).to(self.device)
+            self._holdout_set = None
         self._holdout_lengths = holdout_set.episode_lengths
         self.data_fingerprint = data_fingerprint(dataset)
-        self.generator = torch.Generator().manual_seed(config.seed)
         K = model.ensemble_size
         if config.num_elites is not None and config.num_elites > K:
             raise ValueError(f"TrainingConfig.num_elites={config.num_elites} exceeds the model's "
                              f"ensemble_size={K}")
-        n_train = len(self.train_lengths)
-        # the episodes each member samples from: all of them, or its own bootstrap resample
-        self.member_pools = (torch.randint(n_train, (K, n_train), generator=self.generator)
-                             if config.bootstrap and K > 1 else None)
+        self.generator = torch.Generator().manual_seed(config.seed)
+        self.batches = TrainingBatches(model, train_set, config, self.generator, self.dist)
         self.updates = 0
         self.best_score = math.inf
         self.member_scores = torch.full((K,), math.inf, dtype=torch.float64)
@@ -133,10 +126,6 @@ class WorldModelTrainer:
         self.best_state: dict | None = None
         self.bad_evals = 0
         self.history: list[dict] = []
-        self._batch: TensorDictBase | None = None
-        self._batch_indices: torch.Tensor | None = None
-        self._t0 = 0
-        self._state: TensorDictBase | None = None  # encoder state carried across chunks
         self.logger = None
         # time accounting, for the training benchmark: optimizer work vs holdout evaluation
         self.time_in_model = 0.0
@@ -160,10 +149,6 @@ class WorldModelTrainer:
         train_loss = PCMLoss(self.model, action_weight=c.action_weight, dynamics_loss=c.dynamics_loss,
                              count_reducer=d.all_reduce)
         self._ddp = DistributedDataParallel(train_loss, forward_sync_buffers=False)
-
-    def _sharded(self) -> bool:
-        """Across processes with shard sampling: the batch indices are the whole batch's."""
-        return self.dist is not None and self.config.distributed_sampling == "shard"
 
     def _is_main(self) -> bool:
         return self.dist is None or self.dist.is_main
@@ -223,88 +208,9 @@ class WorldModelTrainer:
         self.train_time_s = time.perf_counter() - start
         return self.model
 
-    def _streams(self) -> bool:
-        return self.config.batch_composition == "streams"
-
-    def _draw_episodes(self) -> torch.Tensor:
-        """Random training episodes for a batch: ``[B]``, or ``[K, B]`` (member k's in row k)."""
-        K, n = self.model.ensemble_size, len(self.train_lengths)
-        B = self.config.batch_episodes
-        if self.dist is not None and not self._sharded():
-            B = self.dist.share(B)  # this rank's share, from its own stream
-        idx = torch.randint(n, (B,) if K == 1 else (K, B), generator=self.generator)
-        if self.member_pools is not None:
-            idx = self.member_pools.gather(1, idx)
-        return idx.to(self.train_lengths.device)
-
-    def _next_chunk(self):
-        c = self.config
-        if self._batch is None:
-            idx = self._draw_episodes()
-            if self._streams():
-                self._set_batch(idx, start_positions(self.train_lengths[idx], c.chunk_len, self.generator))
-                self._state = burn_in_state(self.model, self._batch, self._mine(self._t0), c.chunk_len)
-            else:
-                self._set_batch(idx)
-        if self._streams():
-            chunk = stream_chunk(self._batch, self._mine(self._t0), c.chunk_len)
-        else:
-            chunk = self._batch[..., self._t0:self._t0 + c.chunk_len]
-        if self._state is not None:  # the loss reads the carried state at step 0 (a free view)
-            chunk = chunk.clone(recurse=False)
-            chunk.set("pcm", chunk.get("pcm").clone(recurse=False).update(
-                self._state.unsqueeze(-1).expand(*chunk.shape)))
-        return chunk
-
-    def _set_batch(self, indices: torch.Tensor, t0: int | torch.Tensor = 0, state=None):
-        """Episodes ``indices`` (``[B]``, or ``[K, B]``: member k's in row k), cut to the longest.
-
-        Streams: ``t0`` holds each stream's position, and the episodes are padded to the longest
-        training episode, so that any stream can take any episode next.
-
-        With shard sampling across processes, ``indices`` and ``state`` are the whole batch's and
-        this rank keeps its share; every rank runs as many chunks as the batch's longest episode.
-        """
-        longest = int(self.train_lengths.max() if self._streams() else self.train_lengths[indices].max())
-        self._batch_indices = indices
-        if self._sharded():
-            indices = self.dist.shard(indices)
-            state = None if state is None else self.dist.shard(state)
-        elif self.dist is not None:
-            longest = int(self.dist.all_reduce(torch.tensor(longest), "max"))
-        self._batch = self._episodes(indices, longest)
-        self._t0, self._state = t0, state
-
-    def _episodes(self, indices: torch.Tensor, length: int) -> TensorDictBase:
-        """Training episodes ``indices`` (any shape), padded or cut to ``length`` steps."""
-        if self.train_data is not None:
-            return self.train_data[indices][..., :length]
-        flat = self._train_set.episodes(indices.flatten().cpu(), length=length)
-        return flat.reshape(*indices.shape, length).to(self.train_lengths.device)
-
-    def _advance(self) -> None:
-        """Move every stream on by a chunk (a finished one to a fresh episode), or the batch."""
-        L = self.config.chunk_len
-        if not self._streams():
-            self._t0 += L
-            if self._t0 >= self._batch.shape[-1]:
-                self._batch = None
-            return
-        self._t0 = self._t0 + L
-        done = self._t0 >= self.train_lengths[self._batch_indices]
-        if bool(done.any()):
-            self._batch_indices = torch.where(done, self._draw_episodes(), self._batch_indices)
-            self._t0 = torch.where(done, 0, self._t0)
-            rows = self._mine(done).nonzero(as_tuple=True)
-            self._batch[rows] = self._episodes(self._mine(self._batch_indices)[rows], self._batch.shape[-1])
-
-    def _mine(self, whole: torch.Tensor) -> torch.Tensor:
-        """This rank's rows of a whole-batch tensor (shard sampling), else the tensor itself."""
-        return self.dist.shard(whole) if self._sharded() else whole
-
     def _update(self) -> TensorDictBase:
         self.model.train()
-        chunk = self._next_chunk()
+        chunk = self.batches.next_chunk()
         t = time.perf_counter()
         losses = self.loss(chunk) if self._ddp is None else self._ddp(chunk)
         loss = whole = total_loss(losses)
@@ -329,9 +235,7 @@ class WorldModelTrainer:
         self.optimizer.step()
         self.time_in_model += time.perf_counter() - t
         self.transitions_seen += int(chunk.get(MASK).sum())
-        if self.model.policy_conditioned:
-            self._state = losses.get("pcm")
-        self._advance()
+        self.batches.advance(losses.get("pcm") if self.model.policy_conditioned else None)
         self.updates += 1
         return losses
 
@@ -380,13 +284,13 @@ class WorldModelTrainer:
             return self.holdout_data[start:start + size]
         stop = min(start + size, len(self._holdout_lengths))
         batch = self._holdout_set.episodes(torch.arange(start, stop), length=int(self._holdout_lengths.max()))
-        return batch.to(self.train_lengths.device)
+        return batch.to(self.device)
 
     def _holdout_episodes(self) -> TensorDictBase:
         """Every holdout episode, padded (a memory-mapped dataset's are gathered for the call)."""
         if self.holdout_data is not None:
             return self.holdout_data
-        return self._holdout_set.episodes().to(self.train_lengths.device)
+        return self._holdout_set.episodes().to(self.device)
 
     def _evaluate(self) -> bool:
         """Score the holdout; keep each member's best weights; True when patience is exhausted."""
@@ -477,7 +381,8 @@ class WorldModelTrainer:
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict:
-        state = self._state
+        b = self.batches
+        state = b.state
         return {
             "format": TRAINER_FORMAT,
             "model": self.model.checkpoint_dict(),
@@ -492,8 +397,8 @@ class WorldModelTrainer:
             "history": self.history,
             "torch_rng": torch.get_rng_state(),
             "sampler_rng": self.generator.get_state(),
-            "batch_indices": self._batch_indices if self._batch is not None else None,
-            "t0": self._t0,
+            "batch_indices": b.indices if b.batch is not None else None,
+            "t0": b.positions,
             "encoder_state": None if state is None else state.cpu().to_dict(),
             "data_fingerprint": self.data_fingerprint,
         } | ({} if self.dist is None else self._distributed_state(state))
@@ -504,17 +409,16 @@ class WorldModelTrainer:
         With shard sampling, the top-level entries are the whole batch's (its indices, and the
         ranks' encoder states put back in order), as a single process would write them.
         """
-        d = self.dist
-        batch = self._batch_indices if self._batch is not None else None
+        d, b = self.dist, self.batches
         ranks = d.all_gather_object({
             "torch_rng": torch.get_rng_state(), "sampler_rng": self.generator.get_state(),
-            "batch_indices": batch, "t0": self._t0,
+            "batch_indices": b.indices if b.batch is not None else None, "t0": b.positions,
             "encoder_state": None if state is None else state.cpu().to_dict(),
         })
         extra = {"distributed": {"world_size": d.world_size, "sampling": self.config.distributed_sampling,
                                  "ranks": ranks}}
-        if self._sharded() and state is not None:
-            extra["encoder_state"] = _unshard([r["encoder_state"] for r in ranks], self._batch_indices.ndim - 1)
+        if b.sharded and state is not None:
+            extra["encoder_state"] = _unshard([r["encoder_state"] for r in ranks], b.indices.ndim - 1)
         return extra
 
     def save_checkpoint(self, path: str | os.PathLike | None = None) -> Path | None:
@@ -575,7 +479,7 @@ class WorldModelTrainer:
         if trainer.dist is not None or "distributed" in payload:
             idx, t0, enc = trainer._restore_rank(payload, path)
         if idx is not None:
-            trainer._set_batch(idx, t0, None if enc is None else TensorDict(enc, batch_size=list(idx.shape)))
+            trainer.batches.set(idx, t0, None if enc is None else TensorDict(enc, batch_size=list(idx.shape)))
         return trainer
 
     def _restore_rank(self, payload: dict, path) -> tuple:
