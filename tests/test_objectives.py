@@ -127,5 +127,81 @@ def test_bad_arguments_are_named():
         PCMLoss(make_model(), dynamics_loss="l1")
     with pytest.raises(ValueError, match="action_weight"):
         PCMLoss(make_model(), action_weight=-1)
+    with pytest.raises(ValueError, match="rollout_steps"):
+        PCMLoss(make_model(), rollout_steps=0)
     with pytest.raises(ValueError, match=r"\[B, T, obs_dim\]"):
         PCMLoss(make_model())(chunk()[:, 0])
+
+
+def open_loop_by_hand(model, td, steps):
+    """The multi-step term step by step: from every start t, feed the model its own mean
+    predictions (one start, one step at a time) and average each horizon's squared errors."""
+    obs, act = td["observation"], td["action"]
+    nxt, rew, mask = td["next", "observation"], td["next", "reward"], td["pcm", "mask"]
+    emb, _ = model.sequence(obs, act)
+    B, T = mask.shape
+    per_horizon = {j: [] for j in range(2, steps + 1)}
+    for b in range(B):
+        for t in range(T):
+            s = obs[b, t]
+            for j in range(1, steps + 1):
+                u = t + j - 1  # the real step whose transition the j-step prediction targets
+                if u >= T or not bool(mask[b, t:u + 1].all()):
+                    break
+                e = None if emb is None else emb[b, u]
+                loc = model.predict(s, act[b, u], e).loc
+                if j > 1:
+                    target = model.normalize_targets(s, nxt[b, u], rew[b, u])
+                    per_horizon[j].append((loc - target).pow(2).mean())
+                s = s + loc[:OBS] * model.delta_std + model.delta_mean
+    return torch.stack([torch.stack(v).mean() for v in per_horizon.values()]).mean()
+
+
+@pytest.mark.parametrize("policy_conditioned", [True, False])
+def test_open_loop_loss_matches_feeding_the_model_its_own_predictions(policy_conditioned):
+    model = make_model(policy_conditioned=policy_conditioned)
+    mask = torch.ones(3, 7, dtype=torch.bool)
+    mask[1, 4:] = False  # a short episode: its chains stop at its end
+    td = chunk(B=3, T=7, mask=mask)
+    out = PCMLoss(model, rollout_steps=4, rollout_weight=0.5)(td)
+    torch.testing.assert_close(out["loss_rollout"], 0.5 * open_loop_by_hand(model, td, 4))
+    one_step = PCMLoss(model)(td)
+    assert "loss_rollout" not in one_step.keys()
+    torch.testing.assert_close(out["loss_dynamics"], one_step["loss_dynamics"])  # the one-step term is unchanged
+    short = chunk(B=2, T=3)  # chains longer than the chunk stop at its end
+    torch.testing.assert_close(PCMLoss(model, rollout_steps=10)(short)["loss_rollout"],
+                               open_loop_by_hand(model, short, 3))
+
+
+def test_open_loop_loss_ignores_unknown_next_observations_and_keeps_gradients_finite():
+    model = make_model().train()
+    td = chunk(B=2, T=6)
+    td["pcm", "valid_next"] = torch.ones(2, 6, dtype=torch.bool)
+    td["pcm", "valid_next"][0, 2] = False
+    td["next", "observation"][0, 2] = float("nan")  # a timeout: next observation unknown
+    out = PCMLoss(model, rollout_steps=3)(td)
+    out["loss_rollout"].backward()
+    grads = [p.grad for p in model.parameters() if p.grad is not None]
+    assert grads and all(bool(torch.isfinite(g).all()) for g in grads)
+    assert any(float(g.abs().sum()) > 0 for g in grads)
+    clean = td.clone()
+    clean["next", "observation"][0, 2] = 123.0  # any value there: the chains through it are cut
+    torch.testing.assert_close(PCMLoss(model.eval(), rollout_steps=3)(clean)["loss_rollout"],
+                               PCMLoss(model.eval(), rollout_steps=3)(td)["loss_rollout"])
+
+
+def test_shares_of_a_split_batch_add_up_to_the_whole_batch_loss():
+    """What training across processes relies on: with the counts summed over the parts (the
+    all-reduce), each part's terms are its share of the whole batch's, the open-loop one included."""
+    model = make_model()
+    mask = torch.ones(4, 7, dtype=torch.bool)
+    mask[0, 3:] = mask[3, 5:] = False
+    td = chunk(B=4, T=7, mask=mask)
+    parts, counts = [td[:1], td[1:]], []
+    for part in parts:  # each part's own counts, as every rank holds them before the all-reduce
+        PCMLoss(model, rollout_steps=3, count_reducer=lambda c: counts.append(c) or c)(part)
+    summed = counts[0] + counts[1]
+    shares = [PCMLoss(model, rollout_steps=3, count_reducer=lambda c: summed)(p) for p in parts]
+    whole = PCMLoss(model, rollout_steps=3)(td)
+    for key in ("loss_dynamics", "loss_action", "loss_rollout"):
+        torch.testing.assert_close(shares[0][key] + shares[1][key], whole[key])

@@ -87,7 +87,7 @@ class BenchmarkConfig:
         confidence: level of the reported intervals (coverage is measured at this level).
         selection_metric: the holdout score that picks each model's kept weights (see
             :class:`~torchrl_pcm.training.TrainingConfig`).
-        batch_composition, lr_schedule: as in :class:`~torchrl_pcm.training.TrainingConfig`.
+        batch_composition, lr_schedule, rollout_steps: as in :class:`~torchrl_pcm.training.TrainingConfig`.
         num_rollouts, eval_max_steps, gamma: OPE settings (``evaluate(num_rollouts=,
             max_steps=eval_max_steps)``); ``eval_max_steps=None`` uses ``max_steps``. The true
             values are measured over the same number of steps (:attr:`eval_steps`). The old
@@ -129,6 +129,7 @@ class BenchmarkConfig:
     selection_metric: str = "dynamics_mse"
     batch_composition: str = TrainingConfig.batch_composition
     lr_schedule: str = TrainingConfig.lr_schedule
+    rollout_steps: int = TrainingConfig.rollout_steps
     num_rollouts: int = 10
     eval_max_steps: int | None = None
     gamma: float = DEFAULT_GAMMA
@@ -267,7 +268,7 @@ def _train(c: BenchmarkConfig, dataset: TrajectoryDataset, kind: str, seed: int,
     model = build_model(dataset, policy_conditioned=kind == "PCM", **{"ensemble_size": c.ensemble_size, **c.model})
     config = TrainingConfig(
         bootstrap=c.bootstrap, selection_metric=c.selection_metric,
-        batch_composition=c.batch_composition, lr_schedule=c.lr_schedule,
+        batch_composition=c.batch_composition, lr_schedule=c.lr_schedule, rollout_steps=c.rollout_steps,
         max_updates=c.max_updates, max_time_s=c.max_time_s, seed=seed, batch_episodes=c.batch_episodes,
         lr=c.lr, action_weight=c.action_weight if kind == "PCM" else 0.0,
         eval_every=c.eval_every or max(1, min(200, c.max_updates // 4)), patience=c.patience or 10**6,

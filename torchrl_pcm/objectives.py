@@ -27,6 +27,14 @@ class PCMLoss(LossModule):
         logvar_bound_weight: weight of the log-variance bound penalty (paper's code: 0.01).
         dynamics_loss: ``"nll"`` (Gaussian NLL, default) or ``"mse"``.
         termination_weight: weight of the BCE of a learned termination head, when the model has one.
+        rollout_steps: ``k``: besides the one-step loss, score the model's own open-loop
+            predictions ``2..k`` steps ahead from every step of the chunk, each step fed the
+            model's previous predicted state and the data's action, with the gradient through
+            the chain (against compounding error; ``1``, the default and the paper's: one-step
+            only). The policy embedding of those steps is the teacher-forced one (read from
+            the real history). ``loss_rollout`` is the squared error in normalised units,
+            averaged over the steps ``2..k`` and over each one's usable targets.
+        rollout_weight: weight of ``loss_rollout``.
         count_reducer: training across processes: a function that turns this process's step
             counts ``[2, K]`` (the steps with a usable next observation, then all real steps,
             per member) into the counts of the whole batch over every process (an all-reduce
@@ -85,12 +93,16 @@ class PCMLoss(LossModule):
         dynamics_loss: str = "nll",
         termination_weight: float = 1.0,
         count_reducer=None,
+        rollout_steps: int = 1,
+        rollout_weight: float = 1.0,
     ):
         super().__init__()
         if dynamics_loss not in ("nll", "mse"):
             raise ValueError(f"dynamics_loss must be 'nll' or 'mse', got {dynamics_loss!r}")
         if action_weight < 0:
             raise ValueError(f"action_weight must be >= 0, got {action_weight}")
+        if rollout_steps < 1:
+            raise ValueError(f"rollout_steps must be >= 1 (1: the one-step loss only), got {rollout_steps}")
         # stored as a plain attribute: LossModule's convert_to_functional is not needed here
         self.model = model
         self.action_weight = action_weight
@@ -98,6 +110,8 @@ class PCMLoss(LossModule):
         self.dynamics_loss = dynamics_loss
         self.termination_weight = termination_weight
         self.count_reducer = count_reducer
+        self.rollout_steps = rollout_steps
+        self.rollout_weight = rollout_weight
 
     @property
     def in_keys(self):
@@ -144,9 +158,16 @@ class PCMLoss(LossModule):
         sq_err = (pred.loc - target).pow(2)
         dyn_weight = dyn_mask.to(obs.dtype)
         weight = mask.to(obs.dtype)
-        dyn_total, step_total = _member_totals(dyn_weight, K), _member_totals(weight, K)
+        totals = torch.stack([_member_totals(dyn_weight, K), _member_totals(weight, K)])
+        chain = None
+        if self.rollout_steps > 1:
+            next_obs, reward = tensordict.get(k.next_observation), tensordict.get(k.reward)
+            chain = _open_loop_errors(model, obs, action, embeddings, pred.loc, next_obs, reward, dyn_mask,
+                                      self.rollout_steps)
+            totals = torch.cat([totals, torch.stack([_member_totals(w, K) for _, w in chain])])
         if self.count_reducer is not None:
-            dyn_total, step_total = self.count_reducer(torch.stack([dyn_total, step_total])).unbind(0)
+            totals = self.count_reducer(totals)
+        dyn_total, step_total = totals[0], totals[1]
         member_mse = _member_means(sq_err.mean(-1), dyn_weight, dyn_total)
         mse = member_mse.sum()
         if self.dynamics_loss == "nll":
@@ -156,6 +177,8 @@ class PCMLoss(LossModule):
             loss_dynamics = mse
         out = {
             "loss_dynamics": loss_dynamics,
+            **({} if chain is None else {"loss_rollout": self.rollout_weight * torch.stack([
+                _member_means(err, w, total).sum() for (err, w), total in zip(chain, totals[2:])]).mean()}),
             "loss_logvar_bound": self.logvar_bound_weight * model.logvar_clamp.penalty(),
             "dynamics_mse": mse.detach() / K,
             "member_dynamics_mse": member_mse.detach(),
@@ -179,6 +202,30 @@ class PCMLoss(LossModule):
         if last_state is not None:
             result.set("pcm", last_state.detach())
         return result
+
+
+def _open_loop_errors(model, obs, action, embeddings, loc, next_obs, reward, usable, steps: int) -> list:
+    """``[(squared error [*B, T - j + 1], weight)]`` of the predictions ``j = 2..steps`` steps ahead,
+    from every step of the chunk, each fed the previous predicted state (normalised units, as
+    the one-step target). A chain stops where a target is unusable (padding, an unknown next
+    observation), since its next input would be unknown."""
+    time = obs.ndim - 2
+    predicted, _ = model.denormalize_targets(obs, loc)  # one step ahead, from each real state
+    alive = usable.to(obs.dtype)
+    out = []
+    for j in range(1, min(steps, obs.shape[time])):  # the (j + 1)-step prediction from t reads predicted s_{t+j}
+        def ahead(x, j=j):  # steps j.. of a chunk-long tensor: the real step each chain has reached
+            return x.narrow(time, j, x.shape[time] - j)
+
+        predicted = predicted.narrow(time, 0, predicted.shape[time] - 1)
+        alive = alive.narrow(time, 0, alive.shape[time] - 1) * ahead(usable).to(obs.dtype)
+        emb = None if embeddings is None else ahead(embeddings)
+        pred = model.predict(predicted, ahead(action), emb)
+        target = model.normalize_targets(predicted, ahead(next_obs), ahead(reward))
+        target = torch.where(alive.bool().unsqueeze(-1), target, torch.zeros_like(target))
+        out.append(((pred.loc - target).pow(2).mean(-1), alive))
+        predicted, _ = model.denormalize_targets(predicted, pred.loc)
+    return out
 
 
 def _member_totals(weight: torch.Tensor, ensemble_size: int) -> torch.Tensor:

@@ -146,6 +146,12 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
         delta = (next_obs - obs - self.delta_mean) / self.delta_std
         return torch.cat([delta, (reward - self.reward_mean) / self.reward_std], dim=-1)
 
+    def denormalize_targets(self, obs: torch.Tensor, target: torch.Tensor):
+        """``(next_obs, reward)`` that a normalised ``[delta, reward]`` target (or prediction) from
+        ``obs`` stands for: the inverse of :meth:`normalize_targets`."""
+        next_obs = obs + target[..., : self.obs_dim] * self.delta_std + self.delta_mean
+        return next_obs, target[..., self.obs_dim:] * self.reward_std + self.reward_mean
+
     # ------------------------------------------------------------------ encoder
     def members(self, batch_shape, member=None) -> MemberLayout:
         """How a batch meets this model's members (see :class:`~torchrl_pcm.ensemble.MemberLayout`):
@@ -301,8 +307,7 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
         if sample:
             noise = torch.randn(loc.shape, generator=generator, device=loc.device, dtype=loc.dtype)
             loc = loc + noise * (0.5 * pred.logvar).exp()
-        next_obs = obs + loc[..., : self.obs_dim] * self.delta_std + self.delta_mean
-        reward = loc[..., self.obs_dim:] * self.reward_std + self.reward_mean
+        next_obs, reward = self.denormalize_targets(obs, loc)
         term = None if pred.termination_logit is None else torch.sigmoid(pred.termination_logit)
         return next_obs, reward, self.advance(state, obs, action, layout), term
 

@@ -71,7 +71,7 @@ def _add_policy_args(p, help_: str) -> None:
 
 
 def _add_batch_args(p) -> None:
-    """How batches are made and the learning-rate schedule: ``train`` and ``benchmark``."""
+    """How batches are made, the learning-rate schedule and the loss's horizon: ``train`` and ``benchmark``."""
     from torchrl_pcm.training.config import BATCH_COMPOSITIONS, LR_SCHEDULES, TrainingConfig
 
     p.add_argument("--batch-composition", choices=BATCH_COMPOSITIONS, default=None,
@@ -80,6 +80,9 @@ def _add_batch_args(p) -> None:
     p.add_argument("--lr-schedule", choices=LR_SCHEDULES, default=None,
                    help=f"constant, or a half cosine down to lr/10 at --max-updates "
                         f"(default {TrainingConfig.lr_schedule})")
+    p.add_argument("--rollout-steps", type=int, default=None, metavar="K",
+                   help="also train on the model's own open-loop predictions up to K steps ahead "
+                        f"(default {TrainingConfig.rollout_steps}: the one-step loss only)")
 
 
 def build_parser() -> argparse.ArgumentParser:

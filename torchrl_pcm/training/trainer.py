@@ -101,7 +101,9 @@ class WorldModelTrainer:
         self.model = model
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self.dist = _context(distributed)
-        self.loss = PCMLoss(model, action_weight=config.action_weight, dynamics_loss=config.dynamics_loss)
+        self.loss = self._make_loss()
+        # the holdout score is one-step: the open-loop term (rollout_steps > 1) would only cost time
+        self._holdout_loss = self._make_loss(rollout_steps=1)
         self.optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
         train_set, holdout_set = dataset.split(config.holdout_fraction, seed=config.seed)
         self.device = next(model.parameters()).device
@@ -146,9 +148,13 @@ class WorldModelTrainer:
             self.generator.manual_seed(rank_seed(c.seed, d.rank))
         # each term is this rank's share of the whole batch's mean (counts all-reduced): the sum of
         # the ranks' gradients is the single-process gradient on the same episodes
-        train_loss = PCMLoss(self.model, action_weight=c.action_weight, dynamics_loss=c.dynamics_loss,
-                             count_reducer=d.all_reduce)
-        self._ddp = DistributedDataParallel(train_loss, forward_sync_buffers=False)
+        self._ddp = DistributedDataParallel(self._make_loss(count_reducer=d.all_reduce), forward_sync_buffers=False)
+
+    def _make_loss(self, count_reducer=None, rollout_steps: int | None = None) -> PCMLoss:
+        c = self.config
+        return PCMLoss(self.model, action_weight=c.action_weight, dynamics_loss=c.dynamics_loss,
+                       rollout_steps=c.rollout_steps if rollout_steps is None else rollout_steps,
+                       rollout_weight=c.rollout_weight, count_reducer=count_reducer)
 
     def _is_main(self) -> bool:
         return self.dist is None or self.dist.is_main
@@ -268,7 +274,7 @@ class WorldModelTrainer:
             starts = starts[self.dist.rank::self.dist.world_size]
         for i in starts:
             batch = self._holdout_batch(i, batch_size)
-            out = self.loss(batch if K == 1 else batch.expand(K, *batch.shape))
+            out = self._holdout_loss(batch if K == 1 else batch.expand(K, *batch.shape))
             n = float(batch.get(MASK).sum())
             err += out["member_dynamics_mse"].double().cpu() * n
             count += n
