@@ -10,7 +10,7 @@ deterministic policy (10 episodes, horizon 1000, reset seeds 10_000..10_009) and
 written to ``README.md`` in the output directory.
 
 Everything is seeded; the run is single-threaded numpy (a few minutes on one CPU core). The
-algorithm is :class:`torchrl_pcm.data.replay_run.ARS`, the one that
+algorithm is :class:`torchrl_pcm.data.ars.ARS`, the one that
 ``torchrl_pcm.data.replay_run.collect_training_run`` records as a dataset.
 
 Usage::
@@ -29,7 +29,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-from torchrl_pcm.data.replay_run import ARS, OBS_CLIP, OBS_EPS, linear_episode, linear_normaliser
+from torchrl_pcm.data.ars import ARS, OBS_CLIP, OBS_EPS, linear_episode, linear_normaliser
 
 FORMAT = "mlp-policy/1"
 EVAL_SEED0 = 10_000

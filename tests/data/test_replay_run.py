@@ -16,7 +16,8 @@ from tests.data.test_collect import check_layout
 from torchrl_pcm import benchmark
 from torchrl_pcm.benchmark import BenchmarkConfig
 from torchrl_pcm.data import DatasetInfo, TrajectoryDataset, collect_training_run
-from torchrl_pcm.data.replay_run import ARS, parse_replay_spec, training_run_settings
+from torchrl_pcm.data.ars import ARS, training_run_settings
+from torchrl_pcm.data.replay_run import parse_replay_spec
 
 REPO = Path(__file__).resolve().parents[2]
 # Swimmer: linear policies learn it within a few iterations; no termination, so fixed lengths
@@ -107,7 +108,7 @@ def _script():
 
 
 def test_the_script_on_the_package_s_ars_still_trains_the_builtin_ladder(tmp_path):
-    """scripts/train_builtin_policies.py trains with torchrl_pcm.data.replay_run.ARS: its first
+    """scripts/train_builtin_policies.py trains with torchrl_pcm.data.ars.ARS: its first
     Hopper snapshot is the committed built-in policy, bit for bit, and its defaults are those of
     collect_training_run (so a recorded run with seed 0 is the run that trained the ladder)."""
     _script().main(["--env", "Hopper-v5", "--prefix", "hopper_ars", "--iterations", "10",
