@@ -37,7 +37,7 @@ class PCMLoss(LossModule):
         rollout_weight: weight of ``loss_rollout``.
         count_reducer: training across processes: a function that turns this process's step
             counts ``[2, K]`` (the steps with a usable next observation, then all real steps,
-            per member) into the counts of the whole batch over every process (an all-reduce
+            per member; then one row per open-loop horizon with ``rollout_steps > 1``) into the counts of the whole batch over every process (an all-reduce
             sum). Each term is then this process's share of the whole batch's mean, and the sum
             of the processes' gradients is the gradient of one process holding the whole batch.
             :class:`~torchrl_pcm.training.WorldModelTrainer` sets it when it trains across
@@ -48,10 +48,10 @@ class PCMLoss(LossModule):
     step 0 is used (an expanded view costs nothing); without them the chunks start their
     episodes. Rows whose ``"is_init"`` is ``True`` at step 0 start their episode there (the
     carried state is ignored), so one batch may mix chunks that continue episodes and chunks
-    that start them. The output holds ``loss_dynamics``, ``loss_action``, ``loss_logvar_bound`` (and
-    ``loss_termination``), the diagnostics ``dynamics_mse`` and ``action_nll``, and the detached
-    encoder state after the chunk under ``("pcm", "hidden")`` / ``("pcm", "embedding")``
-    (``[B, ...]``) for truncated BPTT.
+    that start them. The output holds ``loss_dynamics``, ``loss_action``, ``loss_logvar_bound``
+    (and ``loss_termination``, ``loss_rollout``), the diagnostics ``dynamics_mse`` and
+    ``action_nll``, and the detached encoder state after the chunk under ``("pcm", "hidden")`` /
+    ``("pcm", "embedding")`` (``[B, ...]``) for truncated BPTT.
 
     An ensemble of ``K`` members reads ``[K, B, T]`` chunks, member ``k`` its slice ``k``. Each
     term is a per-member average and the loss sums them over members, so every member gets the
@@ -177,12 +177,13 @@ class PCMLoss(LossModule):
             loss_dynamics = mse
         out = {
             "loss_dynamics": loss_dynamics,
-            **({} if chain is None else {"loss_rollout": self.rollout_weight * torch.stack([
-                _member_means(err, w, total).sum() for (err, w), total in zip(chain, totals[2:])]).mean()}),
             "loss_logvar_bound": self.logvar_bound_weight * model.logvar_clamp.penalty(),
             "dynamics_mse": mse.detach() / K,
             "member_dynamics_mse": member_mse.detach(),
         }
+        if chain is not None:  # each horizon's members' means, averaged over the horizons
+            horizons = [_member_means(err, w, total).sum() for (err, w), total in zip(chain, totals[2:])]
+            out["loss_rollout"] = self.rollout_weight * torch.stack(horizons).mean()
         if model.policy_conditioned:
             dist = model.decode(obs, embeddings)
             margin = 1e-3 * (model.action_high - model.action_low)
