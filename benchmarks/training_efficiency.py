@@ -7,6 +7,8 @@
         --setting streams --set max_updates=5000 batch_composition=streams --methods PCM --seeds 0 1 2
     # report: a markdown table and OUT/efficiency.png
     PYTHONPATH=. python benchmarks/training_efficiency.py report /tmp/eff/hopper
+    # cost: CPU ms per update of every setting under OUT, timed in one process in alternating rounds
+    PYTHONPATH=. python benchmarks/training_efficiency.py cost --run /tmp/cal/hopper /tmp/eff/hopper
 
 ``--run`` is a finished ``torchrl-pcm benchmark`` run: its saved dataset and true values
 (``data/``, ``truth.json``) are reused, so every setting sees the same data and truth. Models are
@@ -14,6 +16,10 @@ the benchmark's CPU sizes; no early stopping (the whole curve is recorded). At e
 updates, the weights with the best holdout dynamics MSE so far are evaluated on the run's targets
 (normalised absolute error, Spearman, regret@1), with the CPU-seconds spent to get there. The
 true values only score the estimates; nothing is chosen on them.
+
+CPU-seconds of runs that ran at different times compare only as well as the machine's load
+allowed (a loaded 2-core machine inflates a process's CPU time); ``cost`` times every setting's
+updates side by side in one process, the figure to compare settings at equal CPU time by.
 """
 
 from __future__ import annotations
@@ -80,11 +86,8 @@ def train(args) -> None:
             if path.exists():
                 print(f"{path} exists; skipped", flush=True)
                 continue
-            torch.manual_seed(seed)
-            model = build_model(dataset, policy_conditioned=method == "PCM", **model_overrides)
-            config = TrainingConfig(**{"eval_every": args.eval_every, "patience": 10**6, "seed": seed,
-                                       "logger": None, "progress": False, "checkpoint_every": 0,
-                                       "action_weight": 0.01 if method == "PCM" else 0.0, **overrides})
+            model, config = _setting(dataset, method, seed, model_overrides,
+                                     {"eval_every": args.eval_every, **overrides})
             trainer = _MarkingTrainer(model, dataset, config, marks=marks)
             wall = time.perf_counter()
             trainer.fit()
@@ -112,6 +115,43 @@ def train(args) -> None:
             print(f"{args.setting} {method} seed {seed}: {trainer.updates} updates, {last['cpu_s']:.0f} CPU-s, "
                   f"best holdout {min(h['holdout_mse'] for h in trainer.history):.4f}, "
                   f"OPE error {last['absolute_error']:.3f}", flush=True)
+
+
+def _setting(dataset, method: str, seed: int, model_overrides: dict, overrides: dict):
+    """``(model, TrainingConfig)`` of one setting: no early stopping, logs or checkpoints."""
+    torch.manual_seed(seed)
+    model = build_model(dataset, policy_conditioned=method == "PCM", **model_overrides)
+    config = TrainingConfig(**{"patience": 10**6, "seed": seed, "logger": None, "progress": False,
+                               "checkpoint_every": 0, "action_weight": 0.01 if method == "PCM" else 0.0,
+                               **overrides})
+    return model, config
+
+
+def cost(args) -> None:
+    """CPU milliseconds per update of every (setting, method) recorded under OUT, in one process:
+    rounds of ``--updates`` updates, the settings taking turns, median over rounds."""
+    dataset = TrajectoryDataset.load(args.run / "data")
+    settings = {}
+    for p in sorted(args.out.glob("*-seed*.json")):
+        r = json.loads(p.read_text())
+        settings.setdefault((r["setting"], r["method"]), r)
+    trainers = {}
+    for key, r in settings.items():  # the recorded overrides, without evaluations
+        overrides = {**r["overrides"], "max_updates": 10**9, "eval_every": 10**9}
+        model, config = _setting(dataset, r["method"], 0, r.get("model", CPU_MODEL), overrides)
+        trainers[key] = WorldModelTrainer(model, dataset, config)
+    times = {key: [] for key in trainers}
+    for _ in range(args.rounds):
+        for key, trainer in trainers.items():
+            start = time.process_time()
+            for _ in range(args.updates):
+                trainer._update()
+            times[key].append((time.process_time() - start) / args.updates * 1e3)
+    base = np.median(times.get(tuple(args.reference), next(iter(times.values()))))
+    print(f"| setting | method | CPU ms / update | relative to {' '.join(args.reference)} |")
+    print("|---|---|---|---|")
+    for (setting, method), ts in sorted(times.items()):
+        print(f"| {setting} | {method} | {np.median(ts):.1f} | {np.median(ts) / base:.2f}x |")
 
 
 def report(args) -> None:
@@ -208,10 +248,19 @@ def main():
     r = sub.add_parser("report")
     r.add_argument("out", type=Path)
     r.add_argument("--reference", default="episodes", help="the setting the others are timed against")
+    c = sub.add_parser("cost")
+    c.add_argument("--run", type=Path, required=True, help="the run whose data the settings trained on")
+    c.add_argument("out", type=Path)
+    c.add_argument("--updates", type=int, default=50, help="updates per round")
+    c.add_argument("--rounds", type=int, default=3)
+    c.add_argument("--reference", nargs=2, default=["streams", "PCM"], metavar=("SETTING", "METHOD"))
     args = parser.parse_args()
     if args.command == "train":
         torch.set_num_threads(args.threads)
         train(args)
+    elif args.command == "cost":
+        torch.set_num_threads(1)
+        cost(args)
     else:
         report(args)
 
