@@ -51,10 +51,10 @@ class WorldModelTrainer:
     stops when no member improved for ``patience`` evaluations, and ``config.num_elites`` keeps
     the best members.
 
-    An in-memory dataset is padded into one TensorDict once, so a batch is one index operation;
-    a memory-mapped one (``TrajectoryDataset.load(path, mmap=True)``) is never held whole: each
-    batch, and each holdout evaluation's batches, gather only their own episodes from the files,
-    with the same values, so both give the same weights.
+    The batches come from :class:`~torchrl_pcm.training.batches.TrainingBatches`; a memory-mapped
+    dataset (``TrajectoryDataset.load(path, mmap=True)``) is never held whole there, nor in the
+    holdout evaluations, which gather only their own episodes from the files: both give the
+    same weights.
 
     Across processes (``distributed``, launched by ``torchrun``; see
     :mod:`~torchrl_pcm.training.distributed`) the loss is wrapped in
