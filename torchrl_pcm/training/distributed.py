@@ -33,7 +33,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-__all__ = ["DistributedContext", "init_distributed", "rank_seed"]
+__all__ = ["DistributedContext", "distributed_context", "init_distributed", "rank_seed"]
 
 
 @dataclasses.dataclass
@@ -118,6 +118,21 @@ def init_distributed(backend: str | None = None) -> DistributedContext:
     device = torch.device("cuda", torch.cuda.current_device()) if backend == "nccl" else torch.device("cpu")
     return DistributedContext(rank=dist.get_rank(), world_size=dist.get_world_size(), device=device,
                               backend=backend)
+
+
+def distributed_context(distributed) -> DistributedContext | None:
+    """What a ``distributed=`` argument means: ``None`` / ``False``: one process; ``True``: join
+    torchrun's process group (:func:`init_distributed`); a :class:`DistributedContext`: itself.
+
+    Examples:
+        >>> distributed_context(None) is None, distributed_context(False) is None
+        (True, True)
+    """
+    if distributed is None or distributed is False:
+        return None
+    if distributed is True:
+        return init_distributed()
+    return distributed
 
 
 def rank_seed(seed: int, rank: int) -> int:
