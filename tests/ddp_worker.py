@@ -51,7 +51,8 @@ def main(data_dir: str, out: str) -> None:
 
     # shard sampling: the single-process run's batches split over the ranks
     for name, K, kw in (("shard", 1, {}), ("shard_ensemble", 2, {"bootstrap": True}),
-                        ("shard_streams", 1, {"batch_composition": "streams"})):
+                        ("shard_streams", 1, {"batch_composition": "streams"}),
+                        ("shard_rollout", 1, {"rollout_steps": 3})):
         trainer = WorldModelTrainer(model_for(data, K), data, config(distributed_sampling="shard", **kw),
                                     distributed=ctx)
         save(name, trainer.fit())

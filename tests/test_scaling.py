@@ -174,7 +174,9 @@ def _one_process(data, ensemble_size=1, **kw):
 
 
 @pytest.mark.parametrize("name, ensemble_size, kw", [("shard", 1, {}), ("shard_ensemble", 2, {"bootstrap": True}),
-                                                      ("shard_streams", 1, {"batch_composition": "streams"})])
+                                                      ("shard_streams", 1, {"batch_composition": "streams"}),
+                                                      # the open-loop term's counts all-reduced per horizon
+                                                      ("shard_rollout", 1, {"rollout_steps": 3})])
 def test_two_processes_match_one_process(ddp_run, dataset, name, ensemble_size, kw):
     assert_same(_weights(ddp_run, name), _one_process(dataset, ensemble_size, **kw), atol=DDP_ATOL)
 
