@@ -22,6 +22,7 @@ from torchrl_pcm.baselines.fqe import (  # noqa: E402
     TransitionSampler,
     fit_fqe,
     fqe_evaluate,
+    possible_values,
     require_d3rlpy,
     to_d3rlpy_dataset,
 )
@@ -131,12 +132,14 @@ def test_policy_algo_unscales_what_d3rlpy_passes():
     assert rec.low == pytest.approx(OFFSET + 0.5, abs=1e-3) and rec.high == pytest.approx(OFFSET + 0.5, abs=1e-3)
 
 
-def test_constant_reward_value_is_r_over_one_minus_gamma():
+def test_constant_reward_value_is_r_over_one_minus_gamma(recwarn):
     ds = _dataset(reward="constant")
     rec = _Recorder()
     pi = TensorDictModule(rec, in_keys=["observation"], out_keys=["action"])
     est = fqe_evaluate(ds, {"pi": pi}, gamma=GAMMA, settings=FQESettings(**SMALL), progress=False)
     assert est["pi"].value == pytest.approx(1.0 / (1.0 - GAMMA), rel=0.1)
+    # at the top of the possible range, yet converged: no divergence warning
+    assert not [w for w in recwarn if "diverged" in str(w.message)]
     # the policy only ever saw raw observations (scaled ones would be near 0)
     assert OFFSET - 1e-3 <= rec.low and rec.high <= OFFSET + 1 + 1e-3
 
@@ -153,3 +156,30 @@ def test_stochastic_target_is_sampled_not_averaged():
     q0 = fitted.q_value(starts, np.zeros((len(starts), 1), np.float32)).mean()
     assert q0 == pytest.approx(GAMMA / (1.0 - GAMMA), rel=0.15)
     assert value - q0 == pytest.approx(1.0, abs=0.4)
+
+
+def test_possible_values_span_the_rewards_discounted_sum():
+    ds = _dataset(reward="action_sq")  # rewards a^2 in [0, 1]
+    r = ds.data["next", "reward"]
+    low, high = possible_values(ds, GAMMA)
+    assert low == 0.0 and high == pytest.approx(float(r.max()) / (1 - GAMMA))
+    ds.data["next", "reward"] = r - 2.0  # all negative: the lowest is r_min / (1 - gamma), the highest 0
+    low, high = possible_values(ds, GAMMA)
+    assert low == pytest.approx(float(r.min() - 2.0) / (1 - GAMMA)) and high == 0.0
+    assert possible_values(ds, 1.0) == (-np.inf, np.inf)
+
+
+def test_a_diverged_estimate_is_named_in_a_warning(monkeypatch):
+    import torchrl_pcm.baselines.fqe as fqe
+
+    class Diverged:  # what a blown-up fit returns: values far above r_max / (1 - gamma) = 10
+        steps, time_s, losses = 1, 0.0, [1e9]
+
+        def value(self, starts, samples):
+            return np.full(len(starts), 3.0e5)
+
+    monkeypatch.setattr(fqe, "fit_fqe", lambda *a, **k: Diverged())
+    ds = _dataset(reward="constant")
+    with pytest.warns(RuntimeWarning, match=r"'pi' is 3e\+05, outside \[0, 10\].*diverged"):
+        est = fqe_evaluate(ds, {"pi": None}, gamma=GAMMA, settings=FQESettings(**SMALL), progress=False)
+    assert est["pi"].value == pytest.approx(3.0e5)  # reported, not altered

@@ -25,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+import warnings
 from collections.abc import Mapping
 
 import numpy as np
@@ -47,6 +48,7 @@ __all__ = [
     "TransitionSampler",
     "fit_fqe",
     "fqe_evaluate",
+    "possible_values",
     "require_d3rlpy",
     "to_d3rlpy_dataset",
 ]
@@ -94,6 +96,41 @@ class FQESettings:
                 raise ValueError(f"FQESettings.{name} must be >= 1, got {getattr(self, name)}")
         if not self.learning_rate > 0:
             raise ValueError(f"FQESettings.learning_rate must be > 0, got {self.learning_rate}")
+
+
+def possible_values(dataset, gamma: float) -> tuple[float, float]:
+    """The range FQE's estimates must lie in: ``[min(0, r_min), max(0, r_max)] / (1 - gamma)``.
+
+    FQE backs up the data's own rewards (``r_min``, ``r_max``: their range), and an ended
+    episode is worth 0, so any value it can legitimately converge to lies here, however good
+    the policy; an estimate far outside has diverged (``(-inf, inf)`` when ``gamma >= 1``).
+
+    Examples:
+        >>> from torchrl_pcm.data import TrajectoryDataset, collect
+        >>> from torchrl_pcm.policies import ZeroPolicy
+        >>> data = TrajectoryDataset(collect("Hopper-v5", {"zero": ZeroPolicy(3)}, num_episodes=1,
+        ...                                  max_steps=5, progress=False))
+        >>> low, high = possible_values(data, gamma=0.9)
+        >>> low, round(high / float(data.data["next", "reward"].max()), 6)
+        (0.0, 10.0)
+    """
+    if gamma >= 1:
+        return -math.inf, math.inf
+    rewards = dataset.data.get(("next", "reward")).double()
+    return min(0.0, float(rewards.min())) / (1.0 - gamma), max(0.0, float(rewards.max())) / (1.0 - gamma)
+
+
+def _warn_if_diverged(name: str, value: float, bounds: tuple[float, float], settings: FQESettings) -> None:
+    low, high = bounds
+    slack = 0.1 * (high - low)  # a converged fit may overshoot a bound it sits at a little
+    if low - slack <= value <= high + slack:
+        return
+    warnings.warn(
+        f"FQE's estimate for {name!r} is {value:.4g}, outside [{low:.4g}, {high:.4g}], the values "
+        f"the data's rewards allow at this gamma: the fit diverged (n_steps={settings.n_steps}, "
+        f"learning_rate={settings.learning_rate}, target_update_interval="
+        f"{settings.target_update_interval}); try more steps, a lower learning rate or a longer "
+        "target update interval", RuntimeWarning, stacklevel=3)
 
 
 def _reward_scale(dataset, gamma: float, enabled: bool) -> float:
@@ -229,7 +266,8 @@ def fqe_evaluate(
 
     Returns:
         ``{name: ValueEstimate}``; ``returns`` holds the per-start values, ``undiscounted`` is
-        ``nan`` and ``lengths`` are 0 (FQE has no rollouts).
+        ``nan`` and ``lengths`` are 0 (FQE has no rollouts). A ``RuntimeWarning`` names each
+        estimate that lies well outside :func:`possible_values` (a diverged fit).
 
     Examples:
         >>> est = fqe_evaluate(dataset, {"ppo": ppo}, settings=FQESettings(n_steps=5000))  # doctest: +SKIP
@@ -242,6 +280,7 @@ def fqe_evaluate(
     buffer = to_d3rlpy_dataset(dataset, reward_scale=scale)
     starts = dataset.initial_observations if initial_observations is None else initial_observations
     starts = torch.as_tensor(starts, dtype=torch.float32).numpy()
+    bounds = possible_values(dataset, gamma)
     out = {}
     for name, policy in policies.items():
         fitted = fit_fqe(dataset, policy, gamma, s, buffer=buffer, exploration_type=exploration_type)
@@ -249,6 +288,7 @@ def fqe_evaluate(
         n = len(values)
         out[str(name)] = ValueEstimate.from_returns(str(name), values.tolist(), [math.nan] * n, [0] * n,
                                                     gamma, seed=s.seed)
+        _warn_if_diverged(str(name), out[str(name)].value, bounds, s)
         if progress:
             print(f"FQE {name}: {out[str(name)].value:.2f} ({fitted.steps} steps, {fitted.time_s:.0f} s, "
                   f"last TD loss {fitted.losses[-1] if fitted.losses else float('nan'):.4g})", flush=True)
