@@ -30,6 +30,11 @@ def test_config_validation():
         BenchmarkConfig(behaviour=("random",), targets=("a", "b", "c"), methods=("MC",))
     with pytest.raises(ValueError, match="at least 3 target"):
         BenchmarkConfig(behaviour=("random",), targets=("a", "b"))
+    # training settings fail at once, not after the data is collected
+    with pytest.raises(ValueError, match="TrainingConfig.rollout_stride must be >= 1"):
+        BenchmarkConfig(behaviour=("random",), targets=("a", "b", "c"), rollout_steps=3, rollout_stride=0)
+    with pytest.raises(ValueError, match="lr_schedule"):
+        BenchmarkConfig(behaviour=("random",), targets=("a", "b", "c"), lr_schedule="linear")
     with pytest.raises(KeyError, match="unknown preset 'nope'"):
         preset("nope")
 

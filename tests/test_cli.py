@@ -103,10 +103,12 @@ def test_train_resume_continues_the_run(dataset_dir, tmp_path):
 def test_train_takes_the_batch_composition_schedule_and_loss_horizon(dataset_dir, tmp_path):
     out = tmp_path / "m.pt"
     assert main(["train", "--data", str(dataset_dir), "--out", str(out), *TINY_TRAIN,
-                 "--batch-composition", "streams", "--lr-schedule", "cosine", "--rollout-steps", "3"]) == 0
+                 "--batch-composition", "streams", "--lr-schedule", "cosine", "--rollout-steps", "3",
+                 "--rollout-stride", "2"]) == 0
     payload = torch.load(tmp_path / "m" / "last.pt", weights_only=True)
     config = payload["trainer_config"]
-    assert (config["batch_composition"], config["lr_schedule"], config["rollout_steps"]) == ("streams", "cosine", 3)
+    assert (config["batch_composition"], config["lr_schedule"], config["rollout_steps"],
+            config["rollout_stride"]) == ("streams", "cosine", 3, 2)
     assert payload["t0"].shape == (config["batch_episodes"],)  # one position per stream
 
 

@@ -129,20 +129,22 @@ def test_bad_arguments_are_named():
         PCMLoss(make_model(), action_weight=-1)
     with pytest.raises(ValueError, match="rollout_steps"):
         PCMLoss(make_model(), rollout_steps=0)
+    with pytest.raises(ValueError, match="rollout_stride must be >= 1"):
+        PCMLoss(make_model(), rollout_steps=3, rollout_stride=0)
     with pytest.raises(ValueError, match=r"\[B, T, obs_dim\]"):
         PCMLoss(make_model())(chunk()[:, 0])
 
 
-def open_loop_by_hand(model, td, steps):
-    """The multi-step term step by step: from every start t, feed the model its own mean
-    predictions (one start, one step at a time) and average each horizon's squared errors."""
+def open_loop_by_hand(model, td, steps, stride=1):
+    """The multi-step term step by step: from every ``stride``-th start t, feed the model its own
+    mean predictions (one start, one step at a time) and average each horizon's squared errors."""
     obs, act = td["observation"], td["action"]
     nxt, rew, mask = td["next", "observation"], td["next", "reward"], td["pcm", "mask"]
     emb, _ = model.sequence(obs, act)
     B, T = mask.shape
     per_horizon = {j: [] for j in range(2, steps + 1)}
     for b in range(B):
-        for t in range(T):
+        for t in range(0, T, stride):
             s = obs[b, t]
             for j in range(1, steps + 1):
                 u = t + j - 1  # the real step whose transition the j-step prediction targets
@@ -171,6 +173,10 @@ def test_open_loop_loss_matches_feeding_the_model_its_own_predictions(policy_con
     short = chunk(B=2, T=3)  # chains longer than the chunk stop at its end
     torch.testing.assert_close(PCMLoss(model, rollout_steps=10)(short)["loss_rollout"],
                                open_loop_by_hand(model, short, 3))
+    # chains from every 3rd step only (starts 0, 3, 6 of 7: the last one has no step left)
+    strided = PCMLoss(model, rollout_steps=4, rollout_stride=3)(td)["loss_rollout"]
+    torch.testing.assert_close(strided, open_loop_by_hand(model, td, 4, stride=3))
+    assert not torch.allclose(strided, open_loop_by_hand(model, td, 4))
 
 
 def test_open_loop_loss_ignores_unknown_next_observations_and_keeps_gradients_finite():

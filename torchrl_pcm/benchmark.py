@@ -87,7 +87,8 @@ class BenchmarkConfig:
         confidence: level of the reported intervals (coverage is measured at this level).
         selection_metric: the holdout score that picks each model's kept weights (see
             :class:`~torchrl_pcm.training.TrainingConfig`).
-        batch_composition, lr_schedule, rollout_steps: as in :class:`~torchrl_pcm.training.TrainingConfig`.
+        batch_composition, lr_schedule, rollout_steps, rollout_stride: as in
+            :class:`~torchrl_pcm.training.TrainingConfig`.
         num_rollouts, eval_max_steps, gamma: OPE settings (``evaluate(num_rollouts=,
             max_steps=eval_max_steps)``); ``eval_max_steps=None`` uses ``max_steps``. The true
             values are measured over the same number of steps (:attr:`eval_steps`). The old
@@ -130,6 +131,7 @@ class BenchmarkConfig:
     batch_composition: str = TrainingConfig.batch_composition
     lr_schedule: str = TrainingConfig.lr_schedule
     rollout_steps: int = TrainingConfig.rollout_steps
+    rollout_stride: int = TrainingConfig.rollout_stride
     num_rollouts: int = 10
     eval_max_steps: int | None = None
     gamma: float = DEFAULT_GAMMA
@@ -160,6 +162,11 @@ class BenchmarkConfig:
             parse_replay_spec(self.behaviour[0])  # a bad spec fails here, before any work
         self.seeds, self.methods = tuple(self.seeds), tuple(self.methods)
         self.fqe_hidden = tuple(self.fqe_hidden)
+        # the training settings fail here too, before any data is collected
+        TrainingConfig(selection_metric=self.selection_metric, batch_composition=self.batch_composition,
+                       lr_schedule=self.lr_schedule, rollout_steps=self.rollout_steps,
+                       rollout_stride=self.rollout_stride, max_updates=self.max_updates,
+                       batch_episodes=self.batch_episodes, logger=None)
 
     @property
     def eval_steps(self) -> int:
@@ -269,6 +276,7 @@ def _train(c: BenchmarkConfig, dataset: TrajectoryDataset, kind: str, seed: int,
     config = TrainingConfig(
         bootstrap=c.bootstrap, selection_metric=c.selection_metric,
         batch_composition=c.batch_composition, lr_schedule=c.lr_schedule, rollout_steps=c.rollout_steps,
+        rollout_stride=c.rollout_stride,
         max_updates=c.max_updates, max_time_s=c.max_time_s, seed=seed, batch_episodes=c.batch_episodes,
         lr=c.lr, action_weight=c.action_weight if kind == "PCM" else 0.0,
         eval_every=c.eval_every or max(1, min(200, c.max_updates // 4)), patience=c.patience or 10**6,

@@ -35,6 +35,9 @@ class PCMLoss(LossModule):
             the real history). ``loss_rollout`` is the squared error in normalised units,
             averaged over the steps ``2..k`` and over each one's usable targets.
         rollout_weight: weight of ``loss_rollout``.
+        rollout_stride: start the open-loop chains at every ``rollout_stride``-th step of the
+            chunk only (``0, s, 2s, ...``), which divides the term's cost by about ``s``
+            (neighbouring chains overlap nearly step for step); ``1``: from every step.
         count_reducer: training across processes: a function that turns this process's step
             counts ``[2, K]`` (the steps with a usable next observation, then all real steps,
             per member; then one row per open-loop horizon with ``rollout_steps > 1``) into the counts of the whole batch over every process (an all-reduce
@@ -95,6 +98,7 @@ class PCMLoss(LossModule):
         count_reducer=None,
         rollout_steps: int = 1,
         rollout_weight: float = 1.0,
+        rollout_stride: int = 1,
     ):
         super().__init__()
         if dynamics_loss not in ("nll", "mse"):
@@ -103,6 +107,8 @@ class PCMLoss(LossModule):
             raise ValueError(f"action_weight must be >= 0, got {action_weight}")
         if rollout_steps < 1:
             raise ValueError(f"rollout_steps must be >= 1 (1: the one-step loss only), got {rollout_steps}")
+        if rollout_stride < 1:
+            raise ValueError(f"rollout_stride must be >= 1 (1: a chain from every step), got {rollout_stride}")
         # stored as a plain attribute: LossModule's convert_to_functional is not needed here
         self.model = model
         self.action_weight = action_weight
@@ -112,6 +118,7 @@ class PCMLoss(LossModule):
         self.count_reducer = count_reducer
         self.rollout_steps = rollout_steps
         self.rollout_weight = rollout_weight
+        self.rollout_stride = rollout_stride
 
     @property
     def in_keys(self):
@@ -163,7 +170,7 @@ class PCMLoss(LossModule):
         if self.rollout_steps > 1:
             next_obs, reward = tensordict.get(k.next_observation), tensordict.get(k.reward)
             chain = _open_loop_errors(model, obs, action, embeddings, pred.loc, next_obs, reward, dyn_mask,
-                                      self.rollout_steps)
+                                      self.rollout_steps, self.rollout_stride)
             totals = torch.cat([totals, torch.stack([_member_totals(w, K) for _, w in chain])])
         if self.count_reducer is not None:
             totals = self.count_reducer(totals)
@@ -205,24 +212,28 @@ class PCMLoss(LossModule):
         return result
 
 
-def _open_loop_errors(model, obs, action, embeddings, loc, next_obs, reward, usable, steps: int) -> list:
-    """``[(squared error [*B, T - j + 1], weight)]`` of the predictions ``j = 2..steps`` steps ahead,
-    from every step of the chunk, each fed the previous predicted state (normalised units, as
-    the one-step target). A chain stops where a target is unusable (padding, an unknown next
+def _open_loop_errors(model, obs, action, embeddings, loc, next_obs, reward, usable, steps: int,
+                      stride: int = 1) -> list:
+    """``[(squared error [*B, n_j], weight)]`` of the predictions ``j = 2..steps`` steps ahead,
+    from the chunk's steps ``0, stride, 2 * stride, ...`` (the ``n_j`` of them that have ``j``
+    steps left in the chunk), each fed the previous predicted state (normalised units, as the
+    one-step target). A chain stops where a target is unusable (padding, an unknown next
     observation), since its next input would be unknown."""
-    time = obs.ndim - 2
-    predicted, _ = model.denormalize_targets(obs, loc)  # one step ahead, from each real state
-    alive = usable.to(obs.dtype)
-    out = []
-    for j in range(1, min(steps, obs.shape[time])):  # the (j + 1)-step prediction from t reads predicted s_{t+j}
-        def ahead(x, j=j):  # steps j.. of a chunk-long tensor: the real step each chain has reached
-            return x.narrow(time, j, x.shape[time] - j)
+    time, length = obs.ndim - 2, obs.shape[obs.ndim - 2]
 
-        predicted = predicted.narrow(time, 0, predicted.shape[time] - 1)
-        alive = alive.narrow(time, 0, alive.shape[time] - 1) * ahead(usable).to(obs.dtype)
-        emb = None if embeddings is None else ahead(embeddings)
-        pred = model.predict(predicted, ahead(action), emb)
-        target = model.normalize_targets(predicted, ahead(next_obs), ahead(reward))
+    def ahead(x, j):  # the real step j after each chain's start, for the chains that reach it
+        return x.narrow(time, j, length - j)[(slice(None),) * time + (slice(None, None, stride),)]
+
+    predicted, _ = model.denormalize_targets(ahead(obs, 0), ahead(loc, 0))  # one step ahead
+    alive = ahead(usable, 0).to(obs.dtype)
+    out = []
+    for j in range(1, min(steps, length)):  # the (j + 1)-step prediction from t reads predicted s_{t+j}
+        chains = len(range(0, length - j, stride))
+        predicted = predicted.narrow(time, 0, chains)
+        alive = alive.narrow(time, 0, chains) * ahead(usable, j).to(obs.dtype)
+        emb = None if embeddings is None else ahead(embeddings, j)
+        pred = model.predict(predicted, ahead(action, j), emb)
+        target = model.normalize_targets(predicted, ahead(next_obs, j), ahead(reward, j))
         target = torch.where(alive.bool().unsqueeze(-1), target, torch.zeros_like(target))
         out.append(((pred.loc - target).pow(2).mean(-1), alive))
         predicted, _ = model.denormalize_targets(predicted, pred.loc)

@@ -207,7 +207,7 @@ def _train(args, run_dir: Path, ctx) -> None:
         patience=args.patience, action_weight=args.action_weight, checkpoint_every=args.checkpoint_every,
         num_elites=args.num_elites, bootstrap=args.bootstrap or None, selection_metric=args.selection_metric,
         distributed_sampling=args.distributed_sampling, batch_composition=args.batch_composition,
-        lr_schedule=args.lr_schedule, rollout_steps=args.rollout_steps,
+        lr_schedule=args.lr_schedule, rollout_steps=args.rollout_steps, rollout_stride=args.rollout_stride,
     ).items() if v is not None}
     progress = not args.quiet and main
     if args.resume:
@@ -372,7 +372,8 @@ def cmd_benchmark(args) -> None:
         num_rollouts=args.num_rollouts, eval_max_steps=args.eval_max_steps, gamma=args.gamma,
         fqe_steps=args.fqe_steps, ensemble_size=args.ensemble_size, bootstrap=args.bootstrap,
         selection_metric=args.selection_metric, batch_composition=args.batch_composition,
-        lr_schedule=args.lr_schedule, rollout_steps=args.rollout_steps, out_dir=args.out, reuse_dir=args.reuse,
+        lr_schedule=args.lr_schedule, rollout_steps=args.rollout_steps, rollout_stride=args.rollout_stride,
+        out_dir=args.out, reuse_dir=args.reuse,
     )
     # None: not given (0 and 0.0 are values, e.g. --action-weight 0)
     overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in fields.items() if v is not None}

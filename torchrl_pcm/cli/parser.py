@@ -83,6 +83,9 @@ def _add_batch_args(p) -> None:
     p.add_argument("--rollout-steps", type=int, default=None, metavar="K",
                    help="also train on the model's own open-loop predictions up to K steps ahead "
                         f"(default {TrainingConfig.rollout_steps}: the one-step loss only)")
+    p.add_argument("--rollout-stride", type=int, default=None, metavar="S",
+                   help="start those open-loop chains at every S-th step of a chunk only "
+                        f"(default {TrainingConfig.rollout_stride}: from every step)")
 
 
 def build_parser() -> argparse.ArgumentParser:
