@@ -102,3 +102,27 @@ def test_benchmark_table_sets_imagined_against_real_episode_lengths():
     assert "| policy | real episode length | PCM imagined length |" in table
     assert "| a | 1000 | 400 |" in table and "| b | 40 | 40 |" in table
     assert "FQE imagined" not in table
+
+
+def test_an_estimate_far_off_the_scale_is_drawn_at_the_edge_and_listed_in_the_key():
+    # a diverged FQE fit (seen on the Hopper replay data): 3e8 against true values of 190-470
+    fqe = dict(PCM, hopper_ars_100=3.0e8, hopper_ars_160=-2.0e8)
+    fig = estimates_figure(TRUTH, {"PCM": _estimates(PCM), "FQE": _estimates(fqe)})
+    ax, key_ax = fig.axes
+    low, high = ax.get_ylim()
+    span = max(TRUTH.values()) - min(TRUTH.values())
+    # the other points keep a readable scale: the axes end near the widened true-value range
+    assert min(TRUTH.values()) - 1.5 * span < low and high < max(TRUTH.values()) + 1.5 * span
+    # the off-scale points are carets at the edges, labelled with their policy's number
+    carets = {line.get_marker(): line.get_ydata()[0] for line in ax.lines if line.get_marker() in (10, 11)}
+    assert carets[10] == pytest.approx(max(TRUTH.values()) + span)
+    assert carets[11] == pytest.approx(min(TRUTH.values()) - span)
+    labels = {(t.get_text(), round(t.xy[1], 6)) for t in ax.texts}
+    assert ("2", round(carets[10], 6)) in labels and ("3", round(carets[11], 6)) in labels
+    assert "off the scale" in [t.get_text() for t in ax.get_legend().get_texts()][-1]
+    key = key_ax.texts[0].get_text()
+    assert "300000000.0" in key and "-200000000.0" in key
+    # without off-scale estimates nothing changes: no caret, no legend entry for them
+    plain = estimates_figure(TRUTH, {"PCM": _estimates(PCM)}).axes[0]
+    assert not [line for line in plain.lines if line.get_marker() in (10, 11)]
+    assert "off the scale" not in " ".join(t.get_text() for t in plain.get_legend().get_texts())

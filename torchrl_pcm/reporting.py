@@ -199,6 +199,7 @@ def _length_table(truth: Mapping, details: Mapping) -> list[str]:
 
 
 _MARKERS = "osD^vP*X"
+_CARET_UP, _CARET_DOWN = 10, 11  # matplotlib's CARETUPBASE / CARETDOWNBASE: off-scale estimates
 
 
 def estimates_figure(true_values: Mapping[str, float],
@@ -211,6 +212,9 @@ def estimates_figure(true_values: Mapping[str, float],
     line), its points (one per model, all at its true value) are joined by a grey line that
     starts at the identity line (the truth), and a key beside the axes lists number, name, true
     value and every model's estimate. Points whose estimate is not finite are left out of the axes but listed in the key.
+    An estimate further from the true values than their own range (a diverged FQE fit can be
+    off by 1e8) would squash every other point into one spot: it is drawn as a caret at the
+    edge of the axes instead (pointing the way it is off), its value in the key.
 
     Examples:
         >>> est = ValueEstimate.from_returns("pi", [1.0, 3.0], [2.0, 4.0], [10, 10], gamma=0.99)
@@ -228,16 +232,26 @@ def estimates_figure(true_values: Mapping[str, float],
     ax, key_ax = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.4, 1.0]})
     colors = [f"C{i % 10}" for i in range(len(models))]
     finite = [v for v in true_values.values() if math.isfinite(v)]
+    floor, ceiling = _drawn_range(finite)
+    off_scale = False
     points = []  # (label, x, y, colour, left first)
     for i, name in enumerate(names, start=1):
         x = true_values[name]
-        ys = [estimates[m][name].value for m in models]
+        ys = [min(max(estimates[m][name].value, floor), ceiling) for m in models]
         span = [v for v in (x, *ys) if math.isfinite(v)]
         if math.isfinite(x) and len(span) > 1:
             ax.plot([x, x], [min(span), max(span)], color="0.6", lw=1, zorder=1)
         for j, model in enumerate(models):
             r = estimates[model][name]
             if not (math.isfinite(x) and math.isfinite(r.value)):
+                continue
+            if not floor <= r.value <= ceiling:
+                off_scale = True
+                edge = ceiling if r.value > ceiling else floor
+                finite.append(edge)
+                ax.plot([x], [edge], marker=_CARET_UP if r.value > ceiling else _CARET_DOWN, color=colors[j],
+                        ls="none", markersize=9, zorder=3)
+                points.append((str(i), x, edge, colors[j], j % 2 == 1))
                 continue
             finite.append(r.value)
             ci_low, ci_high = r.interval()  # an ensemble's total interval, else the rollout CI
@@ -255,6 +269,9 @@ def estimates_figure(true_values: Mapping[str, float],
                for j, m in enumerate(models)]
     handles += [Line2D([], [], color="k", ls="--", lw=1, label="estimate = truth"),
                 Line2D([], [], color="0.6", lw=1, label="one policy (number in the key)")]
+    if off_scale:
+        handles.append(Line2D([], [], marker=_CARET_UP, color="0.4", ls="none", markersize=9,
+                              label="off the scale (value in the key)"))
     ax.legend(handles=handles, fontsize=8, loc="best")
     ax.set_xlabel("true value (simulator)")
     ax.set_ylabel("estimated value (model)")
@@ -273,6 +290,15 @@ def estimates_figure(true_values: Mapping[str, float],
     ax.set_ylim(ax.get_ylim())
     _place_labels(fig, ax, points)
     return fig
+
+
+def _drawn_range(true_values: list[float]) -> tuple[float, float]:
+    """Estimates are drawn inside the true values' range widened by that range on each side."""
+    if not true_values:
+        return -math.inf, math.inf
+    lo, hi = min(true_values), max(true_values)
+    width = hi - lo or max(abs(hi), 1.0)
+    return lo - width, hi + width
 
 
 def _place_labels(fig, ax, points, fontsize: float = 8.0) -> None:
