@@ -182,8 +182,8 @@ def _time_to_reach(groups: dict, reference: str) -> None:
     """CPU-seconds each setting needs to reach the reference's best holdout MSE at each of its marks,
     seed by seed (the same seed: the same holdout episodes)."""
     print(f"\nCPU-seconds to reach the best holdout MSE of `{reference}` at its marks (same seed):\n")
-    print("| method | setting | seed | reference updates | reference CPU-s | setting's CPU-s | ratio |")
-    print("|---|---|---|---|---|---|---|")
+    print("| method | setting | seed | reference updates | reference CPU-s | setting's updates | setting's CPU-s | ratio |")
+    print("|---|---|---|---|---|---|---|---|")
     for (setting, method), rs in sorted(groups.items()):
         refs = {r["seed"]: r for r in groups.get((reference, method), [])}
         if setting == reference or not refs:
@@ -195,9 +195,11 @@ def _time_to_reach(groups: dict, reference: str) -> None:
             for mark in sorted({m["updates"] for m in ref["marks"]}):
                 seen = [h for h in ref["history"] if h["updates"] <= mark]
                 level, ref_cpu = min(h["holdout_mse"] for h in seen), seen[-1]["cpu_s"]
-                reached = next((h["cpu_s"] for h in r["history"] if h["holdout_mse"] <= level), None)
+                # the updates too: times `cost`'s ms per update, CPU time free of the runs' loads
+                reached = next((h for h in r["history"] if h["holdout_mse"] <= level), None)
                 print(f"| {method} | {setting} | {r['seed']} | {mark} | {ref_cpu:.0f} | "
-                      + (f"{reached:.0f} | {ref_cpu / reached:.2f}x |" if reached else "not reached | - |"))
+                      + (f"{reached['updates']} | {reached['cpu_s']:.0f} | {ref_cpu / reached['cpu_s']:.2f}x |"
+                         if reached else "not reached | - | - |"))
 
 
 def _plot(groups: dict, path: Path) -> None:
