@@ -36,8 +36,10 @@ class PCMLoss(LossModule):
             averaged over the steps ``2..k`` and over each one's usable targets.
         rollout_weight: weight of ``loss_rollout``.
         rollout_stride: start the open-loop chains at every ``rollout_stride``-th step of the
-            chunk only (``0, s, 2s, ...``), which divides the term's cost by about ``s``
-            (neighbouring chains overlap nearly step for step); ``1``: from every step.
+            chunk only (``0, s, 2s, ...``; neighbouring chains overlap nearly step for step),
+            which cuts the term's cost, though by less than ``s``: its many small operations cost
+            per call (``s = 4``, ``k = 5``: 1.3-1.4x a one-step update instead of 1.7-1.8x on
+            the benchmarks' CPU sizes); ``1``: from every step.
         count_reducer: training across processes: a function that turns this process's step
             counts ``[2, K]`` (the steps with a usable next observation, then all real steps,
             per member; then one row per open-loop horizon with ``rollout_steps > 1``) into the counts of the whole batch over every process (an all-reduce
