@@ -162,11 +162,22 @@ class BenchmarkConfig:
             parse_replay_spec(self.behaviour[0])  # a bad spec fails here, before any work
         self.seeds, self.methods = tuple(self.seeds), tuple(self.methods)
         self.fqe_hidden = tuple(self.fqe_hidden)
-        # the training settings fail here too, before any data is collected
-        TrainingConfig(selection_metric=self.selection_metric, batch_composition=self.batch_composition,
-                       lr_schedule=self.lr_schedule, rollout_steps=self.rollout_steps,
-                       rollout_stride=self.rollout_stride, max_updates=self.max_updates,
-                       batch_episodes=self.batch_episodes, logger=None)
+        self.training_config("PCM", seed=0)  # bad training settings fail here, before any work
+
+    def training_config(self, kind: str, seed: int) -> TrainingConfig:
+        """The :class:`~torchrl_pcm.training.TrainingConfig` of one model (``kind`` ``"PCM"`` or
+        ``"PAM"``, which has no action term) trained with ``seed``."""
+        return TrainingConfig(
+            bootstrap=self.bootstrap, selection_metric=self.selection_metric,
+            batch_composition=self.batch_composition, lr_schedule=self.lr_schedule,
+            rollout_steps=self.rollout_steps, rollout_stride=self.rollout_stride,
+            max_updates=self.max_updates, max_time_s=self.max_time_s, seed=seed,
+            batch_episodes=self.batch_episodes, lr=self.lr,
+            action_weight=self.action_weight if kind == "PCM" else 0.0,
+            eval_every=self.eval_every or max(1, min(200, self.max_updates // 4)),
+            patience=self.patience or 10**6, progress=self.progress,
+            **({} if self.training_logs else {"logger": None, "checkpoint_every": 0}),
+        )
 
     @property
     def eval_steps(self) -> int:
@@ -269,19 +280,11 @@ def _estimate_from_dict(d: dict) -> ValueEstimate:
 
 
 def _train(c: BenchmarkConfig, dataset: TrajectoryDataset, kind: str, seed: int, out: Path):
-    from torchrl_pcm.training import TrainingConfig, WorldModelTrainer, build_model
+    from torchrl_pcm.training import WorldModelTrainer, build_model
 
     torch.manual_seed(seed)
     model = build_model(dataset, policy_conditioned=kind == "PCM", **{"ensemble_size": c.ensemble_size, **c.model})
-    config = TrainingConfig(
-        bootstrap=c.bootstrap, selection_metric=c.selection_metric,
-        batch_composition=c.batch_composition, lr_schedule=c.lr_schedule, rollout_steps=c.rollout_steps,
-        rollout_stride=c.rollout_stride,
-        max_updates=c.max_updates, max_time_s=c.max_time_s, seed=seed, batch_episodes=c.batch_episodes,
-        lr=c.lr, action_weight=c.action_weight if kind == "PCM" else 0.0,
-        eval_every=c.eval_every or max(1, min(200, c.max_updates // 4)), patience=c.patience or 10**6,
-        progress=c.progress, **({} if c.training_logs else {"logger": None, "checkpoint_every": 0}),
-    )
+    config = c.training_config(kind, seed)
     run_dir = out / f"seed{seed}" / kind.lower() if c.training_logs else None
     trainer = WorldModelTrainer(model, dataset, config, out_dir=run_dir)
     model = trainer.fit()
