@@ -247,7 +247,7 @@ def estimates_figure(true_values: Mapping[str, float],
                 continue
             if not floor <= r.value <= ceiling:
                 off_scale = True
-                edge = ceiling if r.value > ceiling else floor
+                edge = ys[j]  # clamped to the drawn range above
                 finite.append(edge)
                 ax.plot([x], [edge], marker=_CARET_UP if r.value > ceiling else _CARET_DOWN, color=colors[j],
                         ls="none", markersize=9, zorder=3)
