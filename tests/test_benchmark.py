@@ -9,7 +9,7 @@ import math
 
 import pytest
 
-from torchrl_pcm import benchmark, cli
+from torchrl_pcm import benchmark, benchmark_store, cli
 from torchrl_pcm.benchmark import PRESETS, BenchmarkConfig, preset, resolve_spec, run_benchmark
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
@@ -73,7 +73,7 @@ def test_true_values_read_back_with_null_as_nan(tmp_path):
 
     est = ValueEstimate.from_returns("pi", [1.0, 2.0], [1.0, 2.0], [3, 3], gamma=0.9)
     est = dataclasses.replace(est, stderr=math.nan, returns=[1.0, math.nan])
-    back = benchmark._estimate_from_dict(_strict_json(write_json(tmp_path / "t.json", est.to_dict())))
+    back = benchmark_store.estimate_from_dict(_strict_json(write_json(tmp_path / "t.json", est.to_dict())))
     assert math.isnan(back.stderr) and math.isnan(back.returns[1])
     assert dataclasses.replace(back, stderr=0.0, returns=[]) == dataclasses.replace(est, stderr=0.0, returns=[])
 

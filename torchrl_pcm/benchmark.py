@@ -20,7 +20,6 @@ and importable from here too.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import platform
@@ -38,13 +37,13 @@ from torchrl_pcm.benchmark_presets import PRESETS as PRESETS
 from torchrl_pcm.benchmark_presets import make_policies as make_policies
 from torchrl_pcm.benchmark_presets import preset as preset
 from torchrl_pcm.benchmark_presets import resolve_spec as resolve_spec
-from torchrl_pcm.data import TrajectoryDataset, collect
-from torchrl_pcm.data.replay_run import collect_training_run, is_replay_spec, parse_replay_spec
+from torchrl_pcm.benchmark_store import load_or_collect, load_or_measure_truth
+from torchrl_pcm.data import TrajectoryDataset
+from torchrl_pcm.data.replay_run import is_replay_spec, parse_replay_spec
 from torchrl_pcm.evaluation.results import ValueEstimate
 from torchrl_pcm.evaluation.returns import discounted_return
-from torchrl_pcm.evaluation.true_value import true_value
 from torchrl_pcm.keys import DEFAULT_GAMMA
-from torchrl_pcm.metrics import absolute_error, summarize
+from torchrl_pcm.metrics import calibration, summarize
 from torchrl_pcm.reporting import write_json
 from torchrl_pcm.training.config import TrainingConfig
 
@@ -212,73 +211,6 @@ def behaviour_values(dataset: TrajectoryDataset, gamma: float) -> dict[str, floa
     return {k: float(np.mean(v)) for k, v in out.items()}
 
 
-_DATA_KEYS = ("env_id", "behaviour", "policy_dir", "episodes_per_policy", "max_steps", "data_seed")
-_TRUTH_KEYS = ("env_id", "targets", "policy_dir", "true_value_episodes", "gamma", "data_seed")
-
-
-def _settings(c: BenchmarkConfig, keys, **extra) -> dict:
-    """The settings a saved dataset / truth.json depends on, as JSON would read them back."""
-    return json.loads(json.dumps({**{k: getattr(c, k) for k in keys}, **extra}, default=list))
-
-
-def _replay_run(c: BenchmarkConfig) -> dict | None:
-    """The keyword arguments of the training run that makes the data, when ``behaviour`` names one."""
-    if not is_replay_spec(c.behaviour[0]):
-        return None
-    return parse_replay_spec(c.behaviour[0], c.env_id)  # every setting filled in: they key the data
-
-
-def _load_or_collect(c: BenchmarkConfig, out: Path, behaviour: dict, log) -> TrajectoryDataset:
-    run = _replay_run(c)
-    # a run's resolved settings join the key only when there is a run: older runs' keys stay valid
-    want = _settings(c, _DATA_KEYS, **({"training_run": run} if run else {}))
-    for base in ([Path(c.reuse_dir)] if c.reuse_dir else []) + [out]:
-        manifest = base / "data_settings.json"
-        if manifest.is_file() and json.loads(manifest.read_text()) == want:
-            log(f"reusing dataset from {base / 'data'}")
-            return TrajectoryDataset.load(base / "data")
-    if run:
-        data = collect_training_run(c.env_id, **run, seed=c.data_seed, max_steps=c.max_steps, progress=c.progress)
-    else:
-        data = collect(c.env_id, behaviour, num_episodes=c.episodes_per_policy, max_steps=c.max_steps,
-                       seed=c.data_seed, progress=c.progress)
-    dataset = TrajectoryDataset(data)
-    dataset.save(out / "data", overwrite=True)
-    write_json(out / "data_settings.json", want)
-    return dataset
-
-
-def _load_or_measure_truth(c: BenchmarkConfig, out: Path, targets: dict, log) -> dict[str, ValueEstimate]:
-    want = _settings(c, _TRUTH_KEYS, max_steps=c.eval_steps)
-    for base in ([Path(c.reuse_dir)] if c.reuse_dir else []) + [out]:
-        path = base / "truth.json"
-        if path.is_file() and json.loads(path.read_text())["settings"] == want:
-            log(f"reusing true values from {path}")
-            return {n: _estimate_from_dict(d) for n, d in json.loads(path.read_text())["values"].items()}
-    truth = {name: true_value(c.env_id, pol, num_episodes=c.true_value_episodes, gamma=c.gamma,
-                              max_steps=c.eval_steps, seed=c.data_seed, name=name)
-             for name, pol in targets.items()}
-    write_json(out / "truth.json", {"settings": want, "values": {n: t.to_dict() for n, t in truth.items()}})
-    return truth
-
-
-def _estimate_from_dict(d: dict) -> ValueEstimate:
-    """A ``ValueEstimate.to_dict()`` read back from strict JSON, where ``null`` is a non-finite number.
-
-    Files written before ensembles lack the ensemble fields (their defaults apply). Those fields
-    are ``null`` for a single model, so there ``null`` stays ``None``; once ``member_values`` is
-    present a ``null`` in them is a non-finite number again.
-    """
-    def number(v):
-        return math.nan if v is None else v
-
-    ensemble = ("member_values", "disagreement", "epistemic_low", "epistemic_high", "total_low", "total_high")
-    single = d.get("member_values") is None
-    return ValueEstimate(**{k: None if v is None and single and k in ensemble
-                            else [number(x) for x in v] if isinstance(v, list) else number(v)
-                            for k, v in d.items() if k != "mean_length"})
-
-
 def _train(c: BenchmarkConfig, dataset: TrajectoryDataset, kind: str, seed: int, out: Path):
     from torchrl_pcm.training import WorldModelTrainer, build_model
 
@@ -336,39 +268,6 @@ def _summary(c: BenchmarkConfig, metrics: dict, estimates: dict, true_v: list[fl
     return summary
 
 
-def calibration(true_values: list[float], estimates_by_seed: list[list[ValueEstimate]]) -> dict:
-    """How honest the intervals are, over seeds: coverage (fraction of targets whose true value
-    lies inside the total interval, or the rollout interval of a single model), the interval's
-    mean width in units of the true values' spread, and for ensembles the members' own
-    normalised absolute error and the mean pairwise correlation of members' errors over targets.
-
-    Examples:
-        >>> est = [ValueEstimate.from_returns(n, [v, v, v + 2, v + 2], [0.0] * 4, [1] * 4, 0.9,
-        ...        members=[0, 0, 1, 1], confidence=0.9) for n, v in (("a", 0.0), ("b", 5.0), ("c", 9.0))]
-        >>> cal = calibration([0.5, 5.0, 30.0], [est])  # 30 lies outside c's [-1.5, 21.5]
-        >>> round(cal["coverage"], 3), round(cal["width"], 3), round(cal["member_absolute_error"], 3)
-        (0.667, 0.782, 0.249)
-    """
-    true = np.asarray(true_values, dtype=np.float64)
-    spread = float(np.ptp(true)) or 1.0
-    cover, width, member_err, corr = [], [], [], []
-    for ests in estimates_by_seed:
-        ensemble = ests[0].member_values is not None
-        low, high = np.array([e.interval() for e in ests]).T
-        cover.append(float(np.mean((low <= true) & (true <= high))))
-        width.append(float(np.mean(high - low)) / spread)
-        if ensemble:
-            members = np.array([e.member_values for e in ests])  # [targets, K]
-            member_err.append(float(np.mean([absolute_error(true, m) for m in members.T])))
-            errors = members - true[:, None]
-            c = np.corrcoef(errors.T)
-            corr.append(float(np.nanmean(c[np.triu_indices_from(c, 1)])))
-    out = {"coverage": float(np.mean(cover)), "coverage_per_seed": cover, "width": float(np.mean(width))}
-    if member_err:
-        out.update(member_absolute_error=float(np.mean(member_err)), member_error_correlation=float(np.mean(corr)))
-    return out
-
-
 # ---------------------------------------------------------------------------- the job
 def run_benchmark(c: BenchmarkConfig, log: Callable[[str], None] | None = None) -> dict:
     """Run the benchmark; returns the results dict (also ``out_dir/results.json``).
@@ -403,7 +302,7 @@ def run_benchmark(c: BenchmarkConfig, log: Callable[[str], None] | None = None) 
         raise ValueError(f"target policies must be held out of the data; both sets contain {sorted(overlap)}")
 
     t = time.perf_counter()
-    dataset = _load_or_collect(c, out, behaviour, log)
+    dataset = load_or_collect(c, out, behaviour, log)
     timings["collect"] = time.perf_counter() - t
     log(f"dataset: {dataset.num_episodes} episodes, {len(dataset)} transitions")
     names = list(targets)
@@ -433,7 +332,7 @@ def run_benchmark(c: BenchmarkConfig, log: Callable[[str], None] | None = None) 
 
     # measured after every estimate: no method sees them, nor the policies' random streams they use
     t = time.perf_counter()
-    truth = _load_or_measure_truth(c, out, targets, log)
+    truth = load_or_measure_truth(c, out, targets, log)
     timings["true_values"] = time.perf_counter() - t
     true_v = [truth[n].value for n in names]
     spread = float(np.std(true_v))

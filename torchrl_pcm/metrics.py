@@ -12,6 +12,8 @@ Given true values ``V`` and estimates ``W`` of the same policies (same order):
   Ties in ``W`` are broken pessimistically by default (see :func:`regret_at_k`).
 - :func:`bootstrap_metric`: mean and std of a metric over bootstrap resamples of the policies.
 - :func:`summarize`: all of the above in one flat dict.
+- :func:`calibration`: how honest a method's intervals are over seeds (coverage, width) and,
+  for ensembles, the members' own error and how correlated their errors are.
 
 Every metric is called as ``f(true_values, estimates)`` with 1-D sequences, numpy arrays or
 torch tensors (any dtype/device; computed in float64 on the CPU).
@@ -28,16 +30,20 @@ import inspect
 import math
 import warnings
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 from scipy import stats
 
+if TYPE_CHECKING:  # an annotation only: the metrics take any sequences and need no evaluation code
+    from torchrl_pcm.evaluation.results import ValueEstimate
+
 __all__ = [
     "DegenerateMetricError",
     "absolute_error",
     "bootstrap_metric",
+    "calibration",
     "pearson_correlation",
     "rank_correlation",
     "regret_at_k",
@@ -345,4 +351,38 @@ def summarize(
             except ValueError:
                 out[f"{name}_std"] = math.nan
     out["num_policies"] = v.shape[0]
+    return out
+
+
+def calibration(true_values: list[float], estimates_by_seed: Sequence[Sequence[ValueEstimate]]) -> dict:
+    """How honest the intervals are, over seeds: coverage (fraction of targets whose true value
+    lies inside the total interval, or the rollout interval of a single model), the interval's
+    mean width in units of the true values' spread, and for ensembles the members' own
+    normalised absolute error and the mean pairwise correlation of members' errors over targets.
+
+    Examples:
+        >>> from torchrl_pcm.evaluation import ValueEstimate
+        >>> est = [ValueEstimate.from_returns(n, [v, v, v + 2, v + 2], [0.0] * 4, [1] * 4, 0.9,
+        ...        members=[0, 0, 1, 1], confidence=0.9) for n, v in (("a", 0.0), ("b", 5.0), ("c", 9.0))]
+        >>> cal = calibration([0.5, 5.0, 30.0], [est])  # 30 lies outside c's [-1.5, 21.5]
+        >>> round(cal["coverage"], 3), round(cal["width"], 3), round(cal["member_absolute_error"], 3)
+        (0.667, 0.782, 0.249)
+    """
+    true = np.asarray(true_values, dtype=np.float64)
+    spread = float(np.ptp(true)) or 1.0
+    cover, width, member_err, corr = [], [], [], []
+    for ests in estimates_by_seed:
+        ensemble = ests[0].member_values is not None
+        low, high = np.array([e.interval() for e in ests]).T
+        cover.append(float(np.mean((low <= true) & (true <= high))))
+        width.append(float(np.mean(high - low)) / spread)
+        if ensemble:
+            members = np.array([e.member_values for e in ests])  # [targets, K]
+            member_err.append(float(np.mean([absolute_error(true, m) for m in members.T])))
+            errors = members - true[:, None]
+            c = np.corrcoef(errors.T)
+            corr.append(float(np.nanmean(c[np.triu_indices_from(c, 1)])))
+    out = {"coverage": float(np.mean(cover)), "coverage_per_seed": cover, "width": float(np.mean(width))}
+    if member_err:
+        out.update(member_absolute_error=float(np.mean(member_err)), member_error_correlation=float(np.mean(corr)))
     return out

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from tests.data.test_collect import check_layout
-from torchrl_pcm import benchmark
+from torchrl_pcm import benchmark_store
 from torchrl_pcm.benchmark import BenchmarkConfig
 from torchrl_pcm.data import DatasetInfo, TrajectoryDataset, collect_training_run
 from torchrl_pcm.data.ars import ARS, training_run_settings
@@ -158,16 +158,16 @@ def test_benchmark_data_from_a_run_is_keyed_by_the_run(tmp_path):
     logs = []
     c = BenchmarkConfig(env_id="Swimmer-v5", behaviour=("replay:ars,iterations=2,directions=2",),
                         targets=("zero", "random,seed=1", "random,seed=2"), max_steps=20, out_dir=str(tmp_path / "a"))
-    ds = benchmark._load_or_collect(c, Path(c.out_dir), {}, logs.append)
+    ds = benchmark_store.load_or_collect(c, Path(c.out_dir), {}, logs.append)
     assert ds.num_episodes == 8 and ds.info.source == "training_run" and not logs
     settings = json.loads((tmp_path / "a" / "data_settings.json").read_text())
     assert settings["training_run"]["iterations"] == 2 and settings["training_run"]["step_size"] == 0.01
-    again = benchmark._load_or_collect(c, Path(c.out_dir), {}, logs.append)  # same run: reused
+    again = benchmark_store.load_or_collect(c, Path(c.out_dir), {}, logs.append)  # same run: reused
     assert logs == [f"reusing dataset from {tmp_path / 'a' / 'data'}"] and again.num_episodes == 8
     longer = BenchmarkConfig(**{**c.__dict__, "behaviour": ("replay:ars,iterations=3,directions=2",),
                                 "out_dir": str(tmp_path / "b"), "reuse_dir": str(tmp_path / "a")})
-    assert benchmark._load_or_collect(longer, Path(longer.out_dir), {}, logs.append).num_episodes == 12
+    assert benchmark_store.load_or_collect(longer, Path(longer.out_dir), {}, logs.append).num_episodes == 12
     assert len(logs) == 1  # another run: not reused
     # a policy-collected dataset's key has no training_run entry (older runs' keys stay valid)
     plain = BenchmarkConfig(behaviour=("random",), targets=("zero", "random,seed=1", "random,seed=2"))
-    assert benchmark._replay_run(plain) is None
+    assert benchmark_store.replay_run(plain) is None

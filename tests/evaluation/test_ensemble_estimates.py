@@ -76,17 +76,17 @@ def test_to_dict_round_trips_through_json(members):
 
 
 def test_benchmark_reads_results_with_and_without_the_new_keys(tmp_path):
-    from torchrl_pcm import benchmark
+    from torchrl_pcm import benchmark_store
     from torchrl_pcm.reporting import write_json
 
     single, ens = ensemble("a", [1.0, 2.0], None), ensemble("b", [1.0, 2.0, 4.0, 5.0], [0, 0, 1, 1])
     for est in (single, ens):
         path = write_json(tmp_path / f"{est.name}.json", est.to_dict())
-        assert benchmark._estimate_from_dict(json.loads(path.read_text())) == est
+        assert benchmark_store.estimate_from_dict(json.loads(path.read_text())) == est
     old = {k: v for k, v in single.to_dict().items() if k not in ENSEMBLE_FIELDS + ("confidence",)}
-    assert benchmark._estimate_from_dict(old) == single  # an old results.json
+    assert benchmark_store.estimate_from_dict(old) == single  # an old results.json
     broken = dataclasses.replace(ens, total_low=math.nan)  # null is nan again inside an ensemble
-    back = benchmark._estimate_from_dict(json.loads(write_json(tmp_path / "n.json", broken.to_dict()).read_text()))
+    back = benchmark_store.estimate_from_dict(json.loads(write_json(tmp_path / "n.json", broken.to_dict()).read_text()))
     assert math.isnan(back.total_low) and back.member_values == ens.member_values
 
 

@@ -1,5 +1,5 @@
 """The fit loop: truncated BPTT over the chunks of :mod:`~torchrl_pcm.training.batches`, holdout early
-stopping, checkpoints, logging."""
+stopping and logging; it writes checkpoints with :mod:`~torchrl_pcm.training.checkpointing`."""
 
 from __future__ import annotations
 
