@@ -7,8 +7,10 @@
         --setting streams --set max_updates=5000 batch_composition=streams --methods PCM --seeds 0 1 2
     # report: a markdown table and OUT/efficiency.png
     PYTHONPATH=. python benchmarks/training_efficiency.py report /tmp/eff/hopper
-    # cost: CPU ms per update of every setting under OUT, timed in one process in alternating rounds
+    # cost: CPU ms per update of every setting under OUT, timed in one process in alternating rounds;
+    # writes OUT/cost.json, and `report` then prices every run's updates with it
     PYTHONPATH=. python benchmarks/training_efficiency.py cost --run /tmp/cal/hopper /tmp/eff/hopper
+    PYTHONPATH=. python benchmarks/training_efficiency.py report /tmp/eff/hopper --budgets 100 200 300
 
 ``--run`` is a finished ``torchrl-pcm benchmark`` run: its saved dataset and true values
 (``data/``, ``truth.json``) are reused, so every setting sees the same data and truth. Models are
@@ -152,6 +154,11 @@ def cost(args) -> None:
     print("|---|---|---|---|")
     for (setting, method), ts in sorted(times.items()):
         print(f"| {setting} | {method} | {np.median(ts):.1f} | {np.median(ts) / base:.2f}x |")
+    # what `report` prices every record's updates with
+    (args.out / "cost.json").write_text(json.dumps(
+        {"ms_per_update": {f"{s} {m}": float(np.median(ts)) for (s, m), ts in times.items()},
+         "updates": args.updates, "rounds": args.rounds}, indent=1))
+    print(f"\nwritten: {args.out / 'cost.json'}")
 
 
 def report(args) -> None:
@@ -159,6 +166,17 @@ def report(args) -> None:
     groups: dict[tuple, list] = {}
     for r in records:
         groups.setdefault((r["setting"], r["method"]), []).append(r)
+    cost_file = args.out / "cost.json"
+    if cost_file.is_file():  # CPU time = updates x `cost`'s ms per update, free of the runs' loads
+        ms = json.loads(cost_file.read_text())["ms_per_update"]
+        for (setting, method), rs in groups.items():
+            if f"{setting} {method}" not in ms:
+                print(f"note: {setting} {method} is not in {cost_file}: its runs' own CPU-seconds are used")
+                continue
+            for r in rs:
+                for h in r["history"] + r["marks"]:
+                    h["cpu_s"] = h["updates"] * ms[f"{setting} {method}"] / 1e3
+        print(f"CPU-s: updates x the ms per update in {cost_file}\n")
     print("| setting | method | seeds | updates | CPU-s | best holdout MSE | OPE abs. error | Spearman | regret@1 |")
     print("|---|---|---|---|---|---|---|---|---|")
     for (setting, method), rs in sorted(groups.items()):
@@ -174,6 +192,8 @@ def report(args) -> None:
                   f"{cell(best, '.4f')} | {cell([m['absolute_error'] for _, m in rows])} | "
                   f"{cell([m['spearman'] for _, m in rows])} | {cell([m['regret@1'] for _, m in rows])} |")
     _time_to_reach(groups, args.reference)
+    if args.budgets:
+        _at_equal_cpu(groups, args.budgets)
     _plot(groups, args.out / "efficiency.png")
     print(f"\nplot: {args.out / 'efficiency.png'}")
 
@@ -182,7 +202,7 @@ def _time_to_reach(groups: dict, reference: str) -> None:
     """CPU-seconds each setting needs to reach the reference's best holdout MSE at each of its marks,
     seed by seed (the same seed: the same holdout episodes)."""
     print(f"\nCPU-seconds to reach the best holdout MSE of `{reference}` at its marks (same seed):\n")
-    print("| method | setting | seed | reference updates | reference CPU-s | setting's updates | setting's CPU-s | ratio |")
+    print("| method | setting | seed | reference updates | reference CPU-s | setting's updates | setting's CPU-s | speed-up (reference / setting) |")
     print("|---|---|---|---|---|---|---|---|")
     for (setting, method), rs in sorted(groups.items()):
         refs = {r["seed"]: r for r in groups.get((reference, method), [])}
@@ -200,6 +220,23 @@ def _time_to_reach(groups: dict, reference: str) -> None:
                 print(f"| {method} | {setting} | {r['seed']} | {mark} | {ref_cpu:.0f} | "
                       + (f"{reached['updates']} | {reached['cpu_s']:.0f} | {ref_cpu / reached['cpu_s']:.2f}x |"
                          if reached else "not reached | - | - |"))
+
+
+def _at_equal_cpu(groups: dict, budgets: list[float]) -> None:
+    """Each setting's best holdout MSE within each CPU budget (mean ± std over seeds; "-": a seed's
+    run ended before the budget)."""
+    print("\nBest holdout MSE within a CPU budget (mean ± std over seeds):\n")
+    print("| setting | method | " + " | ".join(f"{b:g} CPU-s" for b in budgets) + " |")
+    print("|---|---|" + "---|" * len(budgets))
+    for (setting, method), rs in sorted(groups.items()):
+        cells = []
+        for budget in budgets:
+            if any(r["history"][-1]["cpu_s"] < budget for r in rs):
+                cells.append("-")
+                continue
+            best = [min(h["holdout_mse"] for h in r["history"] if h["cpu_s"] <= budget) for r in rs]
+            cells.append(f"{np.mean(best):.4f} ± {np.std(best):.4f}")
+        print(f"| {setting} | {method} | " + " | ".join(cells) + " |")
 
 
 def _plot(groups: dict, path: Path) -> None:
@@ -250,6 +287,8 @@ def main():
     r = sub.add_parser("report")
     r.add_argument("out", type=Path)
     r.add_argument("--reference", default="episodes", help="the setting the others are timed against")
+    r.add_argument("--budgets", nargs="*", type=float, default=[],
+                   help="CPU-seconds at which to compare every setting's best holdout MSE")
     c = sub.add_parser("cost")
     c.add_argument("--run", type=Path, required=True, help="the run whose data the settings trained on")
     c.add_argument("out", type=Path)
