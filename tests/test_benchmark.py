@@ -11,6 +11,7 @@ import pytest
 
 from torchrl_pcm import benchmark, benchmark_store, cli
 from torchrl_pcm.benchmark import PRESETS, BenchmarkConfig, preset, resolve_spec, run_benchmark
+from torchrl_pcm.training import TrainingConfig
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
 TINY_MODEL = {"hidden_size": 16, "num_layers": 2, "encoder_hidden_size": 8, "encoder_layers": 1,
@@ -116,6 +117,12 @@ def test_benchmark_flags_override_the_preset(captured):
         (4, 5), ("PCM", "PAM"), 0.0, 50, 3, "old", "new")
     assert c.model == {**benchmark.CPU_MODEL, "embedding_size": 8} and c.eval_steps == 50
     assert c.max_steps == preset("hopper-builtin").max_steps
+    # the batch's shape reaches each model's TrainingConfig; by default the library's
+    assert (c.training_config("PAM", 0).batch_episodes, c.training_config("PAM", 0).chunk_len) == (
+        TrainingConfig.batch_episodes, TrainingConfig.chunk_len)
+    assert cli.main(["benchmark", "--preset", "hopper-builtin", "--batch-episodes", "16", "--chunk-len", "40"]) == 0
+    trained = captured[-1].training_config("PCM", 0)
+    assert (trained.batch_episodes, trained.chunk_len) == (16, 40)
     # the old flag names are aliases
     assert cli.main(["benchmark", "--preset", "hopper-builtin", "--horizon", "40", "--rollouts", "2"]) == 0
     assert (captured[-1].eval_max_steps, captured[-1].num_rollouts) == (40, 2)

@@ -73,8 +73,8 @@ class BenchmarkConfig:
         true_value_episodes: simulator episodes per target for the ground truth.
         seeds: training/evaluation seeds (>= 3 for the reported std over seeds).
         methods: subset of ``("PCM", "PAM", "FQE")``.
-        max_updates, max_time_s, batch_episodes, lr, action_weight: training (identical for PCM and
-            PAM; ``action_weight`` is the paper's lambda, used by PCM only).
+        max_updates, max_time_s, batch_episodes, chunk_len, lr, action_weight: training (identical
+            for PCM and PAM; ``action_weight`` is the paper's lambda, used by PCM only).
         eval_every, patience: holdout checks (``None``: every ``max_updates // 4`` updates, at
             most 200) and early stopping (``None``: none, the whole budget is used).
         training_logs: keep each model's checkpoints and CSV log in ``out_dir/seedS/pcm/`` etc.
@@ -116,7 +116,8 @@ class BenchmarkConfig:
     methods: tuple[str, ...] = METHODS
     max_updates: int = 600
     max_time_s: float | None = None
-    batch_episodes: int = 32
+    batch_episodes: int = TrainingConfig.batch_episodes
+    chunk_len: int = TrainingConfig.chunk_len
     lr: float = 1e-3
     action_weight: float = 0.01
     eval_every: int | None = None
@@ -171,7 +172,7 @@ class BenchmarkConfig:
             batch_composition=self.batch_composition, lr_schedule=self.lr_schedule,
             rollout_steps=self.rollout_steps, rollout_stride=self.rollout_stride,
             max_updates=self.max_updates, max_time_s=self.max_time_s, seed=seed,
-            batch_episodes=self.batch_episodes, lr=self.lr,
+            batch_episodes=self.batch_episodes, chunk_len=self.chunk_len, lr=self.lr,
             action_weight=self.action_weight if kind == "PCM" else 0.0,
             eval_every=self.eval_every or max(1, min(200, self.max_updates // 4)),
             patience=self.patience or 10**6, progress=self.progress,

@@ -373,7 +373,7 @@ def cmd_benchmark(args) -> None:
         fqe_steps=args.fqe_steps, ensemble_size=args.ensemble_size, bootstrap=args.bootstrap,
         selection_metric=args.selection_metric, batch_composition=args.batch_composition,
         lr_schedule=args.lr_schedule, rollout_steps=args.rollout_steps, rollout_stride=args.rollout_stride,
-        out_dir=args.out, reuse_dir=args.reuse,
+        batch_episodes=args.batch_episodes, chunk_len=args.chunk_len, out_dir=args.out, reuse_dir=args.reuse,
     )
     # None: not given (0 and 0.0 are values, e.g. --action-weight 0)
     overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in fields.items() if v is not None}

@@ -71,9 +71,14 @@ def _add_policy_args(p, help_: str) -> None:
 
 
 def _add_batch_args(p) -> None:
-    """How batches are made, the learning-rate schedule and the loss's horizon: ``train`` and ``benchmark``."""
+    """How batches are made and their shape, the learning-rate schedule and the loss's horizon:
+    ``train`` and ``benchmark``."""
     from torchrl_pcm.training.config import BATCH_COMPOSITIONS, LR_SCHEDULES, TrainingConfig
 
+    p.add_argument("--batch-episodes", type=int, default=None,
+                   help=f"episode streams per batch (default {TrainingConfig.batch_episodes})")
+    p.add_argument("--chunk-len", type=int, default=None,
+                   help=f"truncated-BPTT chunk length (default {TrainingConfig.chunk_len})")
     p.add_argument("--batch-composition", choices=BATCH_COMPOSITIONS, default=None,
                    help="whole random episodes read together, or independent episode streams that move "
                         f"to a fresh episode when theirs ends (default {TrainingConfig.batch_composition})")
@@ -204,8 +209,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-time", type=float, default=None, help="wall-clock budget in seconds")
     p.add_argument("--seed", type=int, default=None, help="seed (default 0)")
     p.add_argument("--lr", type=float, default=None, help="Adam learning rate (default 1e-3)")
-    p.add_argument("--batch-episodes", type=int, default=None, help="episodes per batch (default 32)")
-    p.add_argument("--chunk-len", type=int, default=None, help="truncated-BPTT chunk (default 50)")
     p.add_argument("--eval-every", type=int, default=None, help="updates between holdout checks (default 200)")
     p.add_argument("--patience", type=int, default=None, help="holdout checks without gain before stopping (default 8)")
     p.add_argument("--action-weight", type=float, default=None, help="lambda of the action loss (default 0.01)")

@@ -24,16 +24,18 @@ class TrainingConfig:
     """Optimisation settings. The defaults suit a 2-core CPU: about 10 minutes for 200k transitions.
 
     The paper trains with lr 1e-4 for tens of thousands of epochs; on a CPU that is out of reach,
-    so the default uses lr 1e-3 with early stopping: 4500 updates of 32 episode streams x 50
-    steps (7.2M transitions, about 36 passes over 200k) at the measured ~12k transitions/s of the
-    paper's architecture on one thread (``benchmarks/training_speed.py``). :meth:`gpu` gives a
-    larger-budget setting.
+    so the default uses lr 1e-3 with early stopping: 4500 updates of 128 episode streams x 12
+    steps (6.9M transitions, about 35 passes over 200k). :meth:`gpu` gives a larger-budget setting.
 
     Args:
-        batch_episodes: episodes per batch (paper: 32); across processes, the batch of all ranks
+        batch_episodes: episodes (streams) per batch; across processes, the batch of all ranks
             together.
         chunk_len: truncated-BPTT chunk length; the encoder state is carried across chunks, so z_t
-            always depends on the whole history from the episode start (paper's code: 50).
+            always depends on the whole history from the episode start. The paper's code reads 32
+            episodes x 50 steps; 128 x 12 reads as many transitions (1,536 against 1,600) in a
+            quarter of the encoder's sequential steps, so an update costs about 0.77x, and it
+            reaches a lower holdout error within the same CPU time on Hopper and HalfCheetah
+            (docs/benchmarks.md, "Training efficiency: batch shape").
         lr, weight_decay, grad_clip: Adam settings and gradient-norm clipping.
         max_updates: optimizer steps (one per chunk).
         max_time_s: optional wall-clock budget; training stops after it.
@@ -84,8 +86,8 @@ class TrainingConfig:
         100000
     """
 
-    batch_episodes: int = 32
-    chunk_len: int = 50
+    batch_episodes: int = 128
+    chunk_len: int = 12
     lr: float = 1e-3
     weight_decay: float = 0.0
     grad_clip: float = 10.0
