@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -107,8 +108,11 @@ def train(args) -> None:
                                  "spearman": rank_correlation(true_v, values),
                                  "regret@1": regret_at_k(true_v, values, k=1),
                                  "mean_length": [est[n].mean_length for n in names]})
+            # every TrainingConfig field, not only the overrides: `cost` re-times exactly this
+            # setting even after the library's defaults change
+            resolved = {k: v for k, v in dataclasses.asdict(config).items() if k != "logger"}
             record = {"setting": args.setting, "method": method, "seed": seed, "overrides": overrides,
-                      "model": model_overrides,
+                      "config": resolved, "model": model_overrides,
                       "wall_s": wall, "history": trainer.history, "marks": at_marks,
                       "targets": names, "true_values": true_v,
                       "true_lengths": [truth["values"][n].get("mean_length") for n in names]}
@@ -138,8 +142,9 @@ def cost(args) -> None:
         r = json.loads(p.read_text())
         settings.setdefault((r["setting"], r["method"]), r)
     trainers = {}
-    for key, r in settings.items():  # the recorded overrides, without evaluations
-        overrides = {**r["overrides"], "max_updates": 10**9, "eval_every": 10**9}
+    for key, r in settings.items():  # the recorded settings, without evaluations
+        # records from before "config" was kept hold the overrides of the defaults of their time
+        overrides = {**r.get("config", r["overrides"]), "max_updates": 10**9, "eval_every": 10**9}
         model, config = _setting(dataset, r["method"], 0, r.get("model", CPU_MODEL), overrides)
         trainers[key] = WorldModelTrainer(model, dataset, config)
     times = {key: [] for key in trainers}
