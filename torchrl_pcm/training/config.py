@@ -33,7 +33,7 @@ class TrainingConfig:
         chunk_len: truncated-BPTT chunk length; the encoder state is carried across chunks, so z_t
             always depends on the whole history from the episode start. The paper's code reads 32
             episodes x 50 steps; 128 x 12 reads as many transitions (1,536 against 1,600) in a
-            quarter of the encoder's sequential steps, so an update costs about 0.77x, and it
+            quarter of the encoder's sequential steps, so an update costs about 0.8x, and it
             reaches a lower holdout error within the same CPU time on Hopper and HalfCheetah
             (docs/benchmarks.md, "Training efficiency: batch shape").
         lr, weight_decay, grad_clip: Adam settings and gradient-norm clipping.
