@@ -1,5 +1,6 @@
-"""The fit loop: truncated BPTT over the chunks of :mod:`~torchrl_pcm.training.batches`, holdout early
-stopping and logging; it writes checkpoints with :mod:`~torchrl_pcm.training.checkpointing`."""
+"""The fit loop: truncated BPTT over the chunks of :mod:`~torchrl_pcm.training.batches`, and logging;
+it scores the holdout with :mod:`~torchrl_pcm.training.holdout` (early stopping, the best weights)
+and writes checkpoints with :mod:`~torchrl_pcm.training.checkpointing`."""
 
 from __future__ import annotations
 
@@ -25,13 +26,13 @@ from torchrl_pcm.training.batches import TrainingBatches
 from torchrl_pcm.training.checkpointing import CheckpointMixin, data_fingerprint
 from torchrl_pcm.training.config import TrainingConfig
 from torchrl_pcm.training.distributed import distributed_context, rank_seed
-from torchrl_pcm.training.validation import replay_errors
+from torchrl_pcm.training.holdout import HoldoutMixin
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
 __all__ = ["WorldModelTrainer", "as_dataset", "data_fingerprint"]
 
 
-class WorldModelTrainer(CheckpointMixin):
+class WorldModelTrainer(HoldoutMixin, CheckpointMixin):
     """Fits a :class:`PolicyConditionedWorldModel` to a trajectory dataset.
 
     Each batch has ``batch_episodes`` rows, each an episode stream read in chunks of ``chunk_len``
@@ -250,104 +251,6 @@ class WorldModelTrainer(CheckpointMixin):
         if "loss_logvar_bound" in names:  # every rank holds it whole
             out.set("loss_logvar_bound", out.get("loss_logvar_bound") / self.dist.world_size)
         return out
-
-    @torch.no_grad()
-    def holdout_error(self, batch_size: int = 64) -> float:
-        """Masked dynamics MSE on the holdout episodes (normalised units), dropout off; for an
-        ensemble, the mean over members (:meth:`member_holdout_errors` has each)."""
-        return float(self.member_holdout_errors(batch_size).mean())
-
-    @torch.no_grad()
-    def member_holdout_errors(self, batch_size: int = 64) -> torch.Tensor:
-        """Each member's masked holdout dynamics MSE, float64 ``[K]`` (every member sees every
-        holdout episode). Across processes the batches are split over the ranks and the sums
-        all-reduced (every rank must call it)."""
-        was_training = self.model.training
-        self.model.eval()
-        K = self.model.ensemble_size
-        err, count = torch.zeros(K, dtype=torch.float64), 0.0
-        starts = range(0, len(self._holdout_lengths), batch_size)
-        if self.dist is not None:
-            starts = starts[self.dist.rank::self.dist.world_size]
-        for i in starts:
-            batch = self._holdout_batch(i, batch_size)
-            out = self._holdout_loss(batch if K == 1 else batch.expand(K, *batch.shape))
-            n = float(batch.get(MASK).sum())
-            err += out["member_dynamics_mse"].double().cpu() * n
-            count += n
-        self.model.train(was_training)
-        if self.dist is not None:
-            total = self.dist.all_reduce(torch.cat([err, torch.tensor([count], dtype=torch.float64)]))
-            err, count = total[:-1], float(total[-1])
-        return err / max(count, 1.0)
-
-    def _holdout_batch(self, start: int, size: int) -> TensorDictBase:
-        """Holdout episodes ``start:start + size``, padded to the longest holdout episode."""
-        if self.holdout_data is not None:
-            return self.holdout_data[start:start + size]
-        stop = min(start + size, len(self._holdout_lengths))
-        batch = self._holdout_set.episodes(torch.arange(start, stop), length=int(self._holdout_lengths.max()))
-        return batch.to(self.device)
-
-    def _holdout_episodes(self) -> TensorDictBase:
-        """Every holdout episode, padded (a memory-mapped dataset's are gathered for the call)."""
-        if self.holdout_data is not None:
-            return self.holdout_data
-        return self._holdout_set.episodes().to(self.device)
-
-    def _evaluate(self) -> bool:
-        """Score the holdout; keep each member's best weights; True when patience is exhausted."""
-        t = time.perf_counter()
-        mse = self.member_holdout_errors()
-        metric = self.config.selection_metric
-        scores = mse if metric == "dynamics_mse" else replay_errors(self.model, self._holdout_episodes())[metric]
-        score = float(scores.mean())
-        self.time_in_eval += time.perf_counter() - t
-        if not math.isfinite(score):
-            raise FloatingPointError(
-                f"training diverged by update {self.updates}: the holdout error is {score}; "
-                "nothing non-finite was saved; lower the learning rate"
-            )
-        # CPU-seconds of this process since fit() began: what the training benchmarks compare
-        entry = {"updates": self.updates, "holdout_mse": float(mse.mean()),
-                 "cpu_s": time.process_time() - self._cpu_start}
-        if metric != "dynamics_mse":
-            entry[f"holdout_{metric}"] = score
-        if len(scores) > 1:
-            entry[f"member_holdout_{'mse' if metric == 'dynamics_mse' else metric}"] = scores.tolist()
-        self.history.append(entry)
-        self._log({f"holdout/{metric}": score} if metric == "dynamics_mse"
-                  else {"holdout/dynamics_mse": entry["holdout_mse"], f"holdout/{metric}": score})
-        improved = scores < self.member_scores
-        if bool(improved.any()):
-            self._keep_best(improved)
-            self.member_scores = torch.where(improved, scores, self.member_scores)
-            self.best_score = float(self.member_scores.mean())
-            self.bad_evals = 0
-            if self.out_dir is not None and self._is_main():
-                self.model.save(self.out_dir / "best.pt", state_dict=self.best_state)
-        else:
-            self.bad_evals += 1
-        return self.bad_evals >= self.config.patience
-
-    def _keep_best(self, improved: torch.Tensor) -> None:
-        """Copy the current weights of the improved members into :attr:`best_state`."""
-        current = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
-        if self.best_state is None or bool(improved.all()):
-            self.best_state = current
-            return
-        rows = improved.nonzero().squeeze(1)
-        for name in self.model.member_parameter_names():
-            self.best_state[name][rows] = current[name][rows.to(current[name].device)]
-
-    def _keep_elites(self) -> None:
-        """Replace the model by its ``num_elites`` best members (by best holdout error)."""
-        m = self.config.num_elites
-        if m is None or m >= self.model.ensemble_size:
-            return
-        elites = sorted(torch.argsort(self.member_scores)[:m].tolist())
-        self.model = self.model.select_members(elites)
-        self.elites = elites
 
     # ------------------------------------------------------------------ logging
     def _open_logger(self):
