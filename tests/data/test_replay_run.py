@@ -107,17 +107,24 @@ def _script():
     return module
 
 
+_ROUND_OFF = dict(rtol=1e-4, atol=1e-6)
+
+
 def test_the_script_on_the_package_s_ars_still_trains_the_builtin_ladder(tmp_path):
     """scripts/train_builtin_policies.py trains with torchrl_pcm.data.ars.ARS: its first
-    Hopper snapshot is the committed built-in policy, bit for bit, and its defaults are those of
-    collect_training_run (so a recorded run with seed 0 is the run that trained the ladder)."""
+    Hopper snapshot is the committed built-in policy, and its defaults are those of
+    collect_training_run (so a recorded run with seed 0 is the run that trained the ladder).
+
+    Equal to float32 round-off, not bit for bit: mujoco's and numpy's sums differ in their last
+    bits from one CPU to another (seen: 1e-7 relative after 10 iterations). Another seed or
+    setting moves every weight by far more than the tolerance."""
     _script().main(["--env", "Hopper-v5", "--prefix", "hopper_ars", "--iterations", "10",
                     "--eval-episodes", "1", "--out", str(tmp_path)])
     builtin = REPO / "torchrl_pcm" / "policies" / "builtin_data" / "Hopper-v5"
     made, committed = np.load(tmp_path / "hopper_ars_010.npz"), np.load(builtin / "hopper_ars_010.npz")
     assert set(made.files) == set(committed.files)
     for key in committed.files:
-        assert np.array_equal(made[key], committed[key]), key
+        np.testing.assert_allclose(made[key], committed[key], **_ROUND_OFF, err_msg=key)
     assert json.loads((tmp_path / "hopper_ars_010.json").read_text())["training"] == \
         json.loads((builtin / "hopper_ars_010.json").read_text())["training"]
     # collect_training_run's defaults are the ladders' settings: the package's ARS with them
@@ -126,8 +133,8 @@ def test_the_script_on_the_package_s_ars_still_trains_the_builtin_ladder(tmp_pat
     env = gym.make("Hopper-v5")
     for _ in range(10):
         ars.iterate(env, 1000)
-    assert np.array_equal(ars.weight.astype(np.float32), committed["layer0.weight"])
-    assert np.array_equal(ars.obs_var.astype(np.float32), committed["obs_norm.var"])
+    np.testing.assert_allclose(ars.weight.astype(np.float32), committed["layer0.weight"], **_ROUND_OFF)
+    np.testing.assert_allclose(ars.obs_var.astype(np.float32), committed["obs_norm.var"], **_ROUND_OFF)
     readme = (REPO / "torchrl_pcm" / "policies" / "builtin_data" / "README.md").read_text()
     assert "--env HalfCheetah-v5 --prefix halfcheetah_ars --iterations 5,10,20,50,100 --alive-bonus 0 " \
            "--step-size 0.02 --noise 0.03 --seed 0" in readme
