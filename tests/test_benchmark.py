@@ -34,6 +34,8 @@ def test_config_validation():
     # training settings fail at once, not after the data is collected
     with pytest.raises(ValueError, match="TrainingConfig.rollout_stride must be >= 1"):
         BenchmarkConfig(behaviour=("random",), targets=("a", "b", "c"), rollout_steps=3, rollout_stride=0)
+    with pytest.raises(ValueError, match="TrainingConfig.action_stride must be >= 1"):
+        BenchmarkConfig(behaviour=("random",), targets=("a", "b", "c"), action_stride=0)
     with pytest.raises(ValueError, match="lr_schedule"):
         BenchmarkConfig(behaviour=("random",), targets=("a", "b", "c"), lr_schedule="linear")
     with pytest.raises(KeyError, match="unknown preset 'nope'"):
@@ -120,9 +122,10 @@ def test_benchmark_flags_override_the_preset(captured):
     # the batch's shape reaches each model's TrainingConfig; by default the library's
     assert (c.training_config("PAM", 0).batch_episodes, c.training_config("PAM", 0).chunk_len) == (
         TrainingConfig.batch_episodes, TrainingConfig.chunk_len)
-    assert cli.main(["benchmark", "--preset", "hopper-builtin", "--batch-episodes", "16", "--chunk-len", "40"]) == 0
+    assert cli.main(["benchmark", "--preset", "hopper-builtin", "--batch-episodes", "16", "--chunk-len", "40",
+                     "--action-stride", "4"]) == 0
     trained = captured[-1].training_config("PCM", 0)
-    assert (trained.batch_episodes, trained.chunk_len) == (16, 40)
+    assert (trained.batch_episodes, trained.chunk_len, trained.action_stride) == (16, 40, 4)
     # the old flag names are aliases
     assert cli.main(["benchmark", "--preset", "hopper-builtin", "--horizon", "40", "--rollouts", "2"]) == 0
     assert (captured[-1].eval_max_steps, captured[-1].num_rollouts) == (40, 2)

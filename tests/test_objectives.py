@@ -131,6 +131,8 @@ def test_bad_arguments_are_named():
         PCMLoss(make_model(), rollout_steps=0)
     with pytest.raises(ValueError, match="rollout_stride must be >= 1"):
         PCMLoss(make_model(), rollout_steps=3, rollout_stride=0)
+    with pytest.raises(ValueError, match="action_stride must be >= 1"):
+        PCMLoss(make_model(), action_stride=0)
     with pytest.raises(ValueError, match=r"\[B, T, obs_dim\]"):
         PCMLoss(make_model())(chunk()[:, 0])
 
@@ -196,18 +198,38 @@ def test_open_loop_loss_ignores_unknown_next_observations_and_keeps_gradients_fi
                                PCMLoss(model.eval(), rollout_steps=3)(td)["loss_rollout"])
 
 
-def test_shares_of_a_split_batch_add_up_to_the_whole_batch_loss():
+def test_action_stride_decodes_every_s_th_real_step_only():
+    model = make_model()
+    mask = torch.ones(3, 7, dtype=torch.bool)
+    mask[1, 4:] = False  # padding at steps 4.. of row 1: of its decoded steps 0, 3, 6 only 0 and 3 count
+    td = chunk(B=3, T=7, mask=mask)
+    out = PCMLoss(model, action_stride=3)(td)
+    emb, _ = model.sequence(td["observation"], td["action"])
+    nll = -model.decode(td["observation"], emb).log_prob(td["action"].clamp(-1 + 2e-3, 1 - 2e-3))
+    decoded = torch.zeros_like(mask)
+    decoded[:, ::3] = True
+    expected = nll[mask & decoded].mean()
+    torch.testing.assert_close(out["action_nll"], expected)
+    assert not torch.allclose(expected, nll[mask].mean())
+    every_step = PCMLoss(model)(td)
+    torch.testing.assert_close(out["loss_dynamics"], every_step["loss_dynamics"])  # the dynamics see every step
+
+
+@pytest.mark.parametrize("kw", [dict(rollout_steps=3), dict(rollout_steps=3, action_stride=2)],
+                         ids=["rollout", "rollout+action_stride"])
+def test_shares_of_a_split_batch_add_up_to_the_whole_batch_loss(kw):
     """What training across processes relies on: with the counts summed over the parts (the
-    all-reduce), each part's terms are its share of the whole batch's, the open-loop one included."""
+    all-reduce), each part's terms are its share of the whole batch's, the open-loop one and a
+    strided action term included."""
     model = make_model()
     mask = torch.ones(4, 7, dtype=torch.bool)
     mask[0, 3:] = mask[3, 5:] = False
     td = chunk(B=4, T=7, mask=mask)
     parts, counts = [td[:1], td[1:]], []
     for part in parts:  # each part's own counts, as every rank holds them before the all-reduce
-        PCMLoss(model, rollout_steps=3, count_reducer=lambda c: counts.append(c) or c)(part)
+        PCMLoss(model, **kw, count_reducer=lambda c: counts.append(c) or c)(part)
     summed = counts[0] + counts[1]
-    shares = [PCMLoss(model, rollout_steps=3, count_reducer=lambda c: summed)(p) for p in parts]
-    whole = PCMLoss(model, rollout_steps=3)(td)
+    shares = [PCMLoss(model, **kw, count_reducer=lambda c: summed)(p) for p in parts]
+    whole = PCMLoss(model, **kw)(td)
     for key in ("loss_dynamics", "loss_action", "loss_rollout"):
         torch.testing.assert_close(shares[0][key] + shares[1][key], whole[key])

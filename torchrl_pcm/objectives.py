@@ -40,9 +40,14 @@ class PCMLoss(LossModule):
             which cuts the term's cost, though by less than ``s``: its many small operations cost
             per call (``s = 4``, ``k = 5``: 1.3-1.4x a one-step update instead of 1.7-1.8x on
             the benchmarks' CPU sizes); ``1``: from every step.
+        action_stride: score the decoder's action reconstruction at every ``action_stride``-th
+            step of the chunk only (``0, s, 2s, ...``): the decoder is as large as the dynamics
+            network, and the embedding of every step still gets gradient through the encoder's
+            recurrence and the dynamics term; ``1`` (default, the paper's): every step.
         count_reducer: training across processes: a function that turns this process's step
             counts ``[2, K]`` (the steps with a usable next observation, then all real steps,
-            per member; then one row per open-loop horizon with ``rollout_steps > 1``) into the counts of the whole batch over every process (an all-reduce
+            per member; then the decoded steps with ``action_stride > 1``; then one row per
+            open-loop horizon with ``rollout_steps > 1``) into the counts of the whole batch over every process (an all-reduce
             sum). Each term is then this process's share of the whole batch's mean, and the sum
             of the processes' gradients is the gradient of one process holding the whole batch.
             :class:`~torchrl_pcm.training.WorldModelTrainer` sets it when it trains across
@@ -101,6 +106,7 @@ class PCMLoss(LossModule):
         rollout_steps: int = 1,
         rollout_weight: float = 1.0,
         rollout_stride: int = 1,
+        action_stride: int = 1,
     ):
         super().__init__()
         if dynamics_loss not in ("nll", "mse"):
@@ -111,6 +117,8 @@ class PCMLoss(LossModule):
             raise ValueError(f"rollout_steps must be >= 1 (1: the one-step loss only), got {rollout_steps}")
         if rollout_stride < 1:
             raise ValueError(f"rollout_stride must be >= 1 (1: a chain from every step), got {rollout_stride}")
+        if action_stride < 1:
+            raise ValueError(f"action_stride must be >= 1 (1: decode every step), got {action_stride}")
         # stored as a plain attribute: LossModule's convert_to_functional is not needed here
         self.model = model
         self.action_weight = action_weight
@@ -121,6 +129,7 @@ class PCMLoss(LossModule):
         self.rollout_steps = rollout_steps
         self.rollout_weight = rollout_weight
         self.rollout_stride = rollout_stride
+        self.action_stride = action_stride
 
     @property
     def in_keys(self):
@@ -168,6 +177,9 @@ class PCMLoss(LossModule):
         dyn_weight = dyn_mask.to(obs.dtype)
         weight = mask.to(obs.dtype)
         totals = torch.stack([_member_totals(dyn_weight, K), _member_totals(weight, K)])
+        decoded = (slice(None),) * (obs.ndim - 2) + (slice(None, None, self.action_stride),)
+        if model.policy_conditioned and self.action_stride > 1:
+            totals = torch.cat([totals, _member_totals(weight[decoded], K)[None]])
         chain = None
         if self.rollout_steps > 1:
             next_obs, reward = tensordict.get(k.next_observation), tensordict.get(k.reward)
@@ -191,13 +203,15 @@ class PCMLoss(LossModule):
             "member_dynamics_mse": member_mse.detach(),
         }
         if chain is not None:  # each horizon's members' means, averaged over the horizons
-            horizons = [_member_means(err, w, total).sum() for (err, w), total in zip(chain, totals[2:])]
+            horizons = [_member_means(err, w, total).sum() for (err, w), total in zip(chain, totals[-len(chain):])]
             out["loss_rollout"] = self.rollout_weight * torch.stack(horizons).mean()
         if model.policy_conditioned:
-            dist = model.decode(obs, embeddings)
+            dist = model.decode(obs[decoded], embeddings[decoded])
             margin = 1e-3 * (model.action_high - model.action_low)
-            clamped = torch.maximum(torch.minimum(action, model.action_high - margin), model.action_low + margin)
-            action_nll = _member_means(-dist.log_prob(clamped), weight, step_total).sum()
+            clamped = torch.maximum(torch.minimum(action[decoded], model.action_high - margin),
+                                    model.action_low + margin)
+            action_total = step_total if self.action_stride == 1 else totals[2]
+            action_nll = _member_means(-dist.log_prob(clamped), weight[decoded], action_total).sum()
             out["loss_action"] = self.action_weight * action_nll
             out["action_nll"] = action_nll.detach() / K
         else:

@@ -91,6 +91,9 @@ def _add_batch_args(p) -> None:
     p.add_argument("--rollout-stride", type=int, default=None, metavar="S",
                    help="start those open-loop chains at every S-th step of a chunk only "
                         f"(default {TrainingConfig.rollout_stride}: from every step)")
+    p.add_argument("--action-stride", type=int, default=None, metavar="S",
+                   help="score the decoder's action reconstruction at every S-th step of a chunk only "
+                        f"(default {TrainingConfig.action_stride}: every step)")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -42,10 +42,11 @@ class TrainingConfig:
         eval_every: updates between holdout evaluations.
         patience: holdout evaluations without improvement before stopping.
         holdout_fraction: fraction of episodes held out (split by episode, seeded).
-        action_weight, dynamics_loss, rollout_steps, rollout_weight, rollout_stride: passed to
-            :class:`~torchrl_pcm.PCMLoss`; ``rollout_steps=k > 1`` adds a loss on the model's own
-            open-loop predictions up to ``k`` steps ahead (the default 1: the paper's one-step
-            loss), from every ``rollout_stride``-th step of each chunk.
+        action_weight, dynamics_loss, rollout_steps, rollout_weight, rollout_stride, action_stride:
+            passed to :class:`~torchrl_pcm.PCMLoss`; ``rollout_steps=k > 1`` adds a loss on the
+            model's own open-loop predictions up to ``k`` steps ahead (the default 1: the paper's
+            one-step loss), from every ``rollout_stride``-th step of each chunk;
+            ``action_stride=s`` scores the action reconstruction at every ``s``-th step only.
         checkpoint_every: updates between checkpoints (0: only at the end and at best scores).
         seed: seeds the split, the batch sampling, dropout and the initial weights.
         logger: ``"csv"``, ``"wandb"`` (offline unless WANDB_MODE says otherwise),
@@ -101,6 +102,7 @@ class TrainingConfig:
     rollout_steps: int = 1
     rollout_weight: float = 1.0
     rollout_stride: int = 1
+    action_stride: int = 1
     checkpoint_every: int = 1000
     seed: int = 0
     logger: str | Logger | None = "csv"
@@ -136,7 +138,7 @@ class TrainingConfig:
             raise ValueError(f"TrainingConfig.logger must be one of {_LOGGERS} or a "
                              f"torchrl.record.loggers.Logger, got {self.logger!r}")
         for name in ("batch_episodes", "chunk_len", "max_updates", "eval_every", "patience", "log_every",
-                     "rollout_steps", "rollout_stride"):
+                     "rollout_steps", "rollout_stride", "action_stride"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainingConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.selection_metric not in SELECTION_METRICS:
