@@ -52,3 +52,6 @@ def test_truth_is_read_from_the_reuse_folder_before_measuring(tmp_path, measured
     reused = dataclasses.replace(c, reuse_dir=str(tmp_path / "old"))
     benchmark_store.load_or_measure_truth(reused, tmp_path / "new", dict.fromkeys(c.targets), logs.append)
     assert len(measured) == 3 and logs == [f"reusing true values from {tmp_path / 'old' / 'truth.json'}"]
+    # the new run's folder holds the values it is scored against
+    assert (json.loads((tmp_path / "new" / "truth.json").read_text())
+            == json.loads((tmp_path / "old" / "truth.json").read_text()))

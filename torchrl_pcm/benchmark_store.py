@@ -65,13 +65,16 @@ def load_or_collect(c: BenchmarkConfig, out: Path, behaviour: dict, log) -> Traj
 
 def load_or_measure_truth(c: BenchmarkConfig, out: Path, targets: dict, log) -> dict[str, ValueEstimate]:
     """The targets' true values: read back from a ``truth.json`` measured with the same settings,
-    else measured in the simulator and written to ``out / "truth.json"``."""
+    else measured in the simulator; either way written to ``out / "truth.json"``, so every run
+    folder holds the values its results were scored against."""
     want = _settings(c, _TRUTH_KEYS, max_steps=c.eval_steps)
     for base in ([Path(c.reuse_dir)] if c.reuse_dir else []) + [out]:
         path = base / "truth.json"
-        if path.is_file() and json.loads(path.read_text())["settings"] == want:
+        if path.is_file() and (saved := json.loads(path.read_text()))["settings"] == want:
             log(f"reusing true values from {path}")
-            return {n: estimate_from_dict(d) for n, d in json.loads(path.read_text())["values"].items()}
+            if base != out:
+                write_json(out / "truth.json", saved)
+            return {n: estimate_from_dict(d) for n, d in saved["values"].items()}
     truth = {name: true_value(c.env_id, pol, num_episodes=c.true_value_episodes, gamma=c.gamma,
                               max_steps=c.eval_steps, seed=c.data_seed, name=name)
              for name, pol in targets.items()}
