@@ -93,6 +93,17 @@ def test_resume_gives_the_same_result_as_an_uninterrupted_run(hopper_data, tmp_p
     assert [h["updates"] for h in resumed.history] == [25, 50]
 
 
+def test_a_checkpoint_from_before_action_stride_resumes_decoding_every_step(hopper_data, tmp_path):
+    trainer = WorldModelTrainer(build_model(hopper_data, **SMALL), hopper_data, quiet(max_updates=5), out_dir=tmp_path)
+    trainer.fit()
+    assert trainer.config.action_stride == TrainingConfig.action_stride == 4
+    assert WorldModelTrainer.resume(tmp_path / "last.pt", hopper_data).loss.action_stride == 4
+    payload = torch.load(tmp_path / "last.pt", weights_only=False)
+    del payload["trainer_config"]["action_stride"]  # what an older version saved
+    torch.save(payload, tmp_path / "old.pt")
+    assert WorldModelTrainer.resume(tmp_path / "old.pt", hopper_data).loss.action_stride == 1
+
+
 def test_best_weights_restored_and_checkpoints_load(hopper_data, tmp_path):
     trainer = WorldModelTrainer(build_model(hopper_data, **SMALL), hopper_data, quiet(max_updates=60), out_dir=tmp_path)
     model = trainer.fit()

@@ -105,7 +105,9 @@ class CheckpointMixin:
         distributed = distributed_context(distributed)
         if distributed is not None:
             model.to(distributed.device)
-        config = TrainingConfig(**{**payload["trainer_config"], **config_overrides})
+        # checkpoints from before action_stride decoded every step; they resume as they trained
+        saved = {"action_stride": 1, **payload["trainer_config"]}
+        config = TrainingConfig(**{**saved, **config_overrides})
         trainer = cls(model, dataset, config, out_dir=out_dir if out_dir is not None else Path(path).parent,
                       distributed=distributed)
         if trainer.data_fingerprint != payload["data_fingerprint"]:

@@ -46,7 +46,9 @@ class TrainingConfig:
             passed to :class:`~torchrl_pcm.PCMLoss`; ``rollout_steps=k > 1`` adds a loss on the
             model's own open-loop predictions up to ``k`` steps ahead (the default 1: the paper's
             one-step loss), from every ``rollout_stride``-th step of each chunk;
-            ``action_stride=s`` scores the action reconstruction at every ``s``-th step only.
+            ``action_stride=s`` scores the action reconstruction at every ``s``-th step only
+            (default 4: the holdout error per update is unchanged at 0.8x the CPU time, see
+            docs/benchmarks.md; 1: every step, as the paper).
         checkpoint_every: updates between checkpoints (0: only at the end and at best scores).
         seed: seeds the split, the batch sampling, dropout and the initial weights.
         logger: ``"csv"``, ``"wandb"`` (offline unless WANDB_MODE says otherwise),
@@ -102,7 +104,7 @@ class TrainingConfig:
     rollout_steps: int = 1
     rollout_weight: float = 1.0
     rollout_stride: int = 1
-    action_stride: int = 1
+    action_stride: int = 4
     checkpoint_every: int = 1000
     seed: int = 0
     logger: str | Logger | None = "csv"
