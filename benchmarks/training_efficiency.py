@@ -133,6 +133,19 @@ def _setting(dataset, method: str, seed: int, model_overrides: dict, overrides: 
     return model, config
 
 
+def time_updates(trainers: dict, updates: int, rounds: int) -> dict:
+    """``{key: [CPU ms per update of each round]}``: the trainers take turns, ``updates`` each per
+    round, so load on the machine hits them alike."""
+    times = {key: [] for key in trainers}
+    for _ in range(rounds):
+        for key, trainer in trainers.items():
+            start = time.process_time()
+            for _ in range(updates):
+                trainer._update()
+            times[key].append((time.process_time() - start) / updates * 1e3)
+    return times
+
+
 def cost(args) -> None:
     """CPU milliseconds per update of every (setting, method) recorded under OUT, in one process:
     rounds of ``--updates`` updates, the settings taking turns, median over rounds."""
@@ -147,13 +160,7 @@ def cost(args) -> None:
         overrides = {**r.get("config", r["overrides"]), "max_updates": 10**9, "eval_every": 10**9}
         model, config = _setting(dataset, r["method"], 0, r.get("model", CPU_MODEL), overrides)
         trainers[key] = WorldModelTrainer(model, dataset, config)
-    times = {key: [] for key in trainers}
-    for _ in range(args.rounds):
-        for key, trainer in trainers.items():
-            start = time.process_time()
-            for _ in range(args.updates):
-                trainer._update()
-            times[key].append((time.process_time() - start) / args.updates * 1e3)
+    times = time_updates(trainers, args.updates, args.rounds)
     base = np.median(times.get(tuple(args.reference), next(iter(times.values()))))
     print(f"| setting | method | CPU ms / update | relative to {' '.join(args.reference)} |")
     print("|---|---|---|---|")

@@ -16,6 +16,7 @@ import time
 import numpy as np
 import torch
 
+from benchmarks.training_efficiency import time_updates
 from torchrl_pcm.benchmark import CPU_MODEL
 from torchrl_pcm.data import TrajectoryDataset
 from torchrl_pcm.training import TrainingConfig, WorldModelTrainer, build_model
@@ -59,13 +60,7 @@ def main(argv=None) -> None:
             trainers[variant]._update()
         warmup[variant] = time.perf_counter() - start
         print(f"{variant}: warm-up {warmup[variant]:.1f} s", flush=True)
-    times = {v: [] for v in trainers}
-    for _ in range(args.rounds):
-        for variant, trainer in trainers.items():
-            start = time.process_time()
-            for _ in range(args.updates):
-                trainer._update()
-            times[variant].append((time.process_time() - start) / args.updates * 1e3)
+    times = time_updates(trainers, args.updates, args.rounds)
     base = np.median(times[args.variants[0]])
     print(f"\n| variant | warm-up s ({args.warmup} updates) | CPU ms / update (median, range) | relative to {args.variants[0]} |")
     print("|---|---|---|---|")
