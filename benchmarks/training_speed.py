@@ -1,4 +1,4 @@
-"""Training throughput of PCM and PAM (default architecture, batch 32 episodes) and the share of
+"""Training throughput of PCM and PAM (default architecture and TrainingConfig) and the share of
 each update spent outside the model's forward/backward/optimizer step.
 
     PYTHONPATH=. python benchmarks/training_speed.py --updates 150 --threads 1 2
@@ -67,8 +67,10 @@ def main():
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     args = parser.parse_args()
     dataset = synthetic_dataset(args.episodes, 1000)
-    print(f"data: {dataset!r}; {args.updates} updates, batch 32 episodes, chunk 50, "
-          "logging every 50 updates, holdout check at the end (timed apart)\n")
+    c = TrainingConfig()
+    print(f"data: {dataset!r}; {args.updates} updates, the default batch ({c.batch_episodes} "
+          f"{c.batch_composition} x {c.chunk_len} steps), logging every {c.log_every} updates, "
+          "holdout check at the end (timed apart)\n")
     print("| threads | model | ms / update | transitions / s | share outside fwd/bwd/step | holdout check (s) |")
     print("|---|---|---|---|---|---|")
     for threads in args.threads:
