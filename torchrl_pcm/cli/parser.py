@@ -93,7 +93,7 @@ def _add_batch_args(p) -> None:
                         f"(default {TrainingConfig.rollout_stride}: from every step)")
     p.add_argument("--action-stride", type=int, default=None, metavar="S",
                    help="score the decoder's action reconstruction at every S-th step of a chunk only "
-                        f"(default {TrainingConfig.action_stride}: every step)")
+                        f"(default {TrainingConfig.action_stride}; 1: every step, as the paper)")
 
 
 def build_parser() -> argparse.ArgumentParser:
