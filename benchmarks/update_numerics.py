@@ -21,6 +21,8 @@ from torchrl_pcm.benchmark import CPU_MODEL
 from torchrl_pcm.data import TrajectoryDataset
 from torchrl_pcm.training import TrainingConfig, WorldModelTrainer, build_model
 
+VARIANTS = ("eager", "compile: loss", "compile: MLPs", "bf16 autocast")
+
 
 def _trainer(dataset, variant: str) -> WorldModelTrainer:
     torch.manual_seed(0)
@@ -45,7 +47,7 @@ def _trainer(dataset, variant: str) -> WorldModelTrainer:
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", required=True, help="a saved TrajectoryDataset (a benchmark run's data/)")
-    p.add_argument("--variants", nargs="+", default=["eager", "compile: loss", "compile: MLPs", "bf16 autocast"])
+    p.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
     p.add_argument("--updates", type=int, default=30)
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--warmup", type=int, default=5)
