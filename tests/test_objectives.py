@@ -233,3 +233,25 @@ def test_shares_of_a_split_batch_add_up_to_the_whole_batch_loss(kw):
     whole = PCMLoss(model, **kw)(td)
     for key in ("loss_dynamics", "loss_action", "loss_rollout"):
         torch.testing.assert_close(shares[0][key] + shares[1][key], whole[key])
+
+
+@pytest.mark.parametrize("members", [1, 2])
+def test_without_policy_conditioning_the_dynamics_read_the_start_embedding_and_nothing_else_runs(members):
+    """The encoder warm-up's loss: a constant embedding (the encoder's at an episode start) at
+    every step, no action term, no gradient into the encoder or decoder, no carried state."""
+    model = make_model(ensemble_size=members)
+    td = chunk() if members == 1 else chunk().expand(members, 3, 6).clone()
+    out = PCMLoss(model, condition_on_policy=False)(td)
+    start = model.initial_state(td.shape)["embedding"]
+    assert torch.equal(start[..., 0, :], start[..., -1, :])  # one embedding for every step
+    pred = model.predict(td["observation"], td["action"], start)
+    target = model.normalize_targets(td["observation"], td["next", "observation"], td["next", "reward"])
+    nll = 0.5 * ((pred.loc - target) ** 2 / pred.logvar.exp() + pred.logvar)
+    expected = nll.mean() * members  # the members' means, summed
+    torch.testing.assert_close(out["loss_dynamics"], expected)
+    assert out["loss_action"].item() == 0.0 and "action_nll" not in out.keys() and "pcm" not in out.keys()
+    total_loss(out).backward()
+    assert all(p.grad is None for p in [*model.encoder.parameters(), *model.decoder.parameters()])
+    assert model.dynamics.input_layer.weight.grad.abs().sum() > 0
+    conditioned = PCMLoss(model)(td)
+    assert not torch.allclose(conditioned["loss_dynamics"], out["loss_dynamics"])

@@ -119,8 +119,9 @@ def test_memmap_load_names_a_corrupted_file(saved, tmp_path):
 def _train(data, ensemble_size=1, out_dir=None, **kw):
     torch.manual_seed(0)
     model = build_model(data, ensemble_size=ensemble_size, **SMALL)
+    # with an encoder warm-up, as a count: the runs cut short for a resume end it where the whole run does
     config = TrainingConfig(**{"max_updates": 20, "eval_every": 5, "batch_episodes": 5, "chunk_len": 12,
-                               "logger": None, "progress": False, **kw})
+                               "logger": None, "progress": False, "encoder_warmup": 6, **kw})
     trainer = WorldModelTrainer(model, data, config, out_dir=out_dir)
     return trainer, trainer.fit()
 

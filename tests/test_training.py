@@ -74,9 +74,11 @@ def test_same_seed_gives_the_same_weights(hopper_data):
     assert not torch.equal(a.dynamics.input_layer.weight, c.dynamics.input_layer.weight)
 
 
-def test_resume_gives_the_same_result_as_an_uninterrupted_run(hopper_data, tmp_path):
+@pytest.mark.parametrize("warmup", [0, 10, 25, 30],
+                         ids=["no-warmup", "resumed-after-warmup", "resumed-at-warmup-end", "resumed-in-warmup"])
+def test_resume_gives_the_same_result_as_an_uninterrupted_run(hopper_data, tmp_path, warmup):
     # chunk_len 30 and updates 25: the interruption falls in the middle of a batch's episodes
-    cfg = dict(max_updates=50, chunk_len=30, eval_every=25, checkpoint_every=25, seed=2)
+    cfg = dict(max_updates=50, chunk_len=30, eval_every=25, checkpoint_every=25, seed=2, encoder_warmup=warmup)
     torch.manual_seed(2)
     full = WorldModelTrainer(build_model(hopper_data, **SMALL), hopper_data, quiet(**cfg), out_dir=tmp_path / "full").fit()
 
@@ -100,8 +102,20 @@ def test_a_checkpoint_from_before_action_stride_resumes_decoding_every_step(hopp
     assert WorldModelTrainer.resume(tmp_path / "last.pt", hopper_data).loss.action_stride == 4
     payload = torch.load(tmp_path / "last.pt", weights_only=False)
     del payload["trainer_config"]["action_stride"]  # what an older version saved
+    del payload["trainer_config"]["encoder_warmup"]
     torch.save(payload, tmp_path / "old.pt")
-    assert WorldModelTrainer.resume(tmp_path / "old.pt", hopper_data).loss.action_stride == 1
+    old = WorldModelTrainer.resume(tmp_path / "old.pt", hopper_data)
+    assert (old.loss.action_stride, old.config.warmup_updates) == (1, 0)
+
+
+def test_a_fractional_warmup_ends_where_it_did_when_a_resume_raises_max_updates(hopper_data, tmp_path):
+    config = quiet(max_updates=10, encoder_warmup=0.6)
+    assert config.warmup_updates == 6
+    WorldModelTrainer(build_model(hopper_data, **SMALL), hopper_data, config, out_dir=tmp_path).fit()
+    resumed = WorldModelTrainer.resume(tmp_path / "last.pt", hopper_data, max_updates=100)
+    assert resumed.config.warmup_updates == 6 and resumed.updates == 10
+    resumed._update()
+    assert resumed.loss.condition_on_policy  # past the warm-up it trained with, not inside 0.6 x 100
 
 
 def test_best_weights_restored_and_checkpoints_load(hopper_data, tmp_path):
@@ -118,9 +132,14 @@ def test_best_weights_restored_and_checkpoints_load(hopper_data, tmp_path):
 
 def test_early_stopping_stops_before_the_budget(hopper_data):
     trainer = WorldModelTrainer(build_model(hopper_data, **SMALL), hopper_data,
-                      quiet(max_updates=10_000, lr=0.0, eval_every=5, patience=2))
+                      quiet(max_updates=10_000, lr=0.0, eval_every=5, patience=2, encoder_warmup=0))
     trainer.fit()
     assert trainer.updates == 15  # first evaluation is the best; two more without improvement
+    # inside an encoder warm-up the patience ends the warm-up (at 15), then runs again for the whole model
+    trainer = WorldModelTrainer(build_model(hopper_data, **SMALL), hopper_data,
+                      quiet(max_updates=10_000, lr=0.0, eval_every=5, patience=2, encoder_warmup=1000))
+    trainer.fit()
+    assert (trainer.warmup_end, trainer.updates) == (15, 25)
 
 
 def test_pam_trains_and_has_no_action_term(hopper_data):
@@ -149,6 +168,96 @@ def test_action_bounds_come_from_the_env(hopper_data):
     model = build_model(hopper_data, **SMALL)
     assert model.action_low.tolist() == [-1.0] * 3 and model.action_high.tolist() == [1.0] * 3
     torch.testing.assert_close(model.obs_std, hopper_data.stats.obs_std)
+
+
+def test_encoder_warmup_trains_the_dynamics_alone_then_starts_the_encoder_from_each_episode_s_start(hopper_data):
+    model = build_model(hopper_data, **SMALL)
+    trainer = WorldModelTrainer(model, hopper_data, quiet(max_updates=20, encoder_warmup=6, chunk_len=10))
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    for _ in range(6):
+        losses = trainer._update()
+    assert losses["loss_action"].item() == 0.0 and trainer.batches.state is None
+    changed = {k.split(".")[0] for k, v in model.state_dict().items() if not torch.equal(v, before[k])}
+    assert "dynamics" in changed and not changed & {"encoder", "decoder"}
+    # the warm-up's checks score the dynamics on the start embedding and keep the best weights
+    for _ in range(3):  # no update between: the first is the best, two do not improve
+        assert trainer._evaluate() is False
+    assert trainer.best_state is not None and trainer.bad_evals == 2 and trainer.history[-1]["warmup"]
+    obs, action = hopper_data.episodes([0]).get("observation")[0, :20], hopper_data.episodes([0]).get("action")[0, :20]
+    start = model.initial_state([20]).get("embedding")
+    with torch.no_grad():
+        warmed = model.eval().predict(obs, action, start).loc
+    warmup_score = trainer.holdout_error()  # scored as trained, on the start embedding
+    trainer._condition_on_policy(True)  # what the 7th update does first
+    with torch.no_grad():  # the switch keeps the warmed predictions, whatever the encoder says
+        torch.testing.assert_close(model.predict(obs, action, torch.randn(20, start.shape[-1])).loc, warmed)
+    assert trainer.holdout_error() == pytest.approx(warmup_score, rel=1e-4)  # the model in use scores so
+    assert trainer.bad_evals == 0  # the patience restarts with the whole model
+    model.train()
+    batches = trainer.batches
+    assert (batches.positions > 0).any()
+    with torch.no_grad():
+        for row, position in enumerate(batches.positions.tolist()):
+            # the state after the episode's first `position` steps, read in one pass
+            episode = batches.batch[row:row + 1, :position]
+            _, state = model.sequence(episode["observation"], episode["action"]) if position else (
+                None, model.initial_state([1]))
+            torch.testing.assert_close(batches.state[row]["hidden"], state[0]["hidden"])
+    losses = trainer._update()
+    assert losses["loss_action"].item() > 0 and "pcm" in losses.keys()
+    assert not torch.equal(model.state_dict()["encoder.gru.weight_hh_l0"], before["encoder.gru.weight_hh_l0"])
+
+
+def test_a_run_that_ends_inside_the_warmup_returns_the_dynamics_it_trained(hopper_data, tmp_path):
+    model = build_model(hopper_data, **SMALL)
+    trainer = WorldModelTrainer(model, hopper_data, quiet(max_updates=8, encoder_warmup=20, eval_every=4),
+                                out_dir=tmp_path)
+    model = trainer.fit()
+    episode = hopper_data.episodes([0])[0, :20]
+    start = model.initial_state([20]).get("embedding")
+    with torch.no_grad():
+        as_trained = model.predict(episode["observation"], episode["action"], start).loc
+        encoded, _ = model.sequence(episode["observation"], episode["action"])
+        in_use = model.predict(episode["observation"], episode["action"], encoded).loc
+    assert not torch.allclose(encoded, start)  # the untrained encoder's z moves ...
+    torch.testing.assert_close(in_use, as_trained)  # ... and the predictions do not follow it
+    assert trainer.history[-1]["warmup"]
+    best = PolicyConditionedWorldModel.load(tmp_path / "best.pt")  # written folded, as returned
+    for key, value in model.state_dict().items():
+        torch.testing.assert_close(best.state_dict()[key], value)
+
+
+def test_a_replay_selection_scores_the_warmup_as_folded(hopper_data):
+    import copy
+
+    from torchrl_pcm.training.holdout import fold_start_embedding
+    from torchrl_pcm.training.validation import replay_errors
+
+    model = build_model(hopper_data, **SMALL)
+    trainer = WorldModelTrainer(model, hopper_data, quiet(max_updates=20, encoder_warmup=10,
+                                                          selection_metric="replay_mse"))
+    for _ in range(4):
+        trainer._update()
+    trainer._evaluate()
+    folded = copy.deepcopy(model)
+    fold_start_embedding(folded)
+    expected = float(replay_errors(folded.eval(), trainer._holdout_episodes())["replay_mse"].mean())
+    assert trainer.history[-1]["holdout_replay_mse"] == pytest.approx(expected, rel=1e-5)
+    unfolded = float(replay_errors(model.eval(), trainer._holdout_episodes())["replay_mse"].mean())
+    assert unfolded != pytest.approx(expected, rel=1e-3)
+
+
+def test_bad_encoder_warmups_are_named(hopper_data):
+    from torchrl_pcm.training.distributed import DistributedContext
+
+    ddp = DistributedContext(rank=0, world_size=2, device=torch.device("cpu"), backend="gloo")
+    with pytest.raises(ValueError, match=r"encoder_warmup=0.6 is not supported across processes yet: "
+                                         r"train with encoder_warmup=0 \(--encoder-warmup 0\)"):
+        WorldModelTrainer(build_model(hopper_data, **SMALL), hopper_data, quiet(max_updates=20, encoder_warmup=0.6),
+                          distributed=ddp)
+    for bad in (-1, 1.0, 1.5, True, "0.6"):
+        with pytest.raises(ValueError, match="encoder_warmup must be a fraction of max_updates in"):
+            TrainingConfig(encoder_warmup=bad)
 
 
 def test_config_errors_are_named():
@@ -310,7 +419,7 @@ def test_replay_errors_match_a_hand_rolled_replay_and_can_drive_model_selection(
         expected = sum(abs(a - b) for a, b in zip(imag, real)) / 3 / scale
         assert float(got["replay_return_error"][k]) == pytest.approx(expected, rel=1e-4)
         assert float(got["replay_mse"][k]) == pytest.approx(sq / n, rel=1e-4)
-    config = TrainingConfig(max_updates=6, eval_every=3, batch_episodes=2, chunk_len=10, logger=None,
+    config = TrainingConfig(max_updates=6, eval_every=3, batch_episodes=2, chunk_len=10, logger=None, encoder_warmup=0,
                             progress=False, selection_metric="replay_return_error")
     trainer = WorldModelTrainer(build_model(data, hidden_size=16, encoder_hidden_size=8, embedding_size=4,
                                             decoder_hidden_size=16), data, config)

@@ -127,6 +127,24 @@ class ResidualMLP(nn.Module):
         )
         self.output_layer = EnsembleLinear(hidden_size, out_dim, ensemble_size)
 
+    @torch.no_grad()
+    def absorb_condition(self, cond: torch.Tensor) -> None:
+        """Fold a constant conditioning input ``cond`` ``[K, cond_dim]`` into the first block's bias
+        and zero its weights: the output for ``cond`` is unchanged and no longer depends on it.
+
+        Examples:
+            >>> mlp = ResidualMLP(5, 2, hidden_size=16, cond_dim=3, dropout=0.0)
+            >>> x, c = torch.randn(4, 5), torch.randn(1, 3)
+            >>> before = mlp(x, c.expand(4, 3))
+            >>> mlp.absorb_condition(c)
+            >>> torch.allclose(mlp(x, torch.randn(4, 3)), before, atol=1e-6)
+            True
+        """
+        layer = self.blocks[0].linear
+        weight = layer.weight[..., layer.in_features - cond.shape[-1]:]  # [K, out, cond_dim], a view
+        layer.bias += torch.einsum("koc,kc->ko", weight, cond.to(weight))
+        weight.zero_()
+
     def forward(self, x: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:
         h = F.silu(self.input_layer(x))
         for i, block in enumerate(self.blocks):

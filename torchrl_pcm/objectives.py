@@ -52,6 +52,10 @@ class PCMLoss(LossModule):
             of the processes' gradients is the gradient of one process holding the whole batch.
             :class:`~torchrl_pcm.training.WorldModelTrainer` sets it when it trains across
             processes; ``None`` (default): this batch is the whole batch.
+        condition_on_policy: ``False`` (PCM only; the warm-up of
+            ``TrainingConfig.encoder_warmup``): every step's dynamics read the encoder's start
+            embedding, a constant, and neither the encoder nor the decoder runs, so the update
+            costs about a PAM update; ``loss_action`` is zero and no encoder state is returned.
 
     The encoder state at the chunk's first step is read from the input, TorchRL-style:
     ``("pcm", "hidden")`` ``[B, T, layers, H]`` and ``("pcm", "embedding")`` ``[B, T, E]``, of which
@@ -107,6 +111,7 @@ class PCMLoss(LossModule):
         rollout_weight: float = 1.0,
         rollout_stride: int = 1,
         action_stride: int = 1,
+        condition_on_policy: bool = True,
     ):
         super().__init__()
         if dynamics_loss not in ("nll", "mse"):
@@ -130,6 +135,7 @@ class PCMLoss(LossModule):
         self.rollout_weight = rollout_weight
         self.rollout_stride = rollout_stride
         self.action_stride = action_stride
+        self.condition_on_policy = condition_on_policy
 
     @property
     def in_keys(self):
@@ -158,15 +164,19 @@ class PCMLoss(LossModule):
         valid_next = tensordict.get(k.valid_next, None)
         dyn_mask = mask if valid_next is None else mask & valid_next.reshape(mask.shape).bool()
 
+        conditioned = model.policy_conditioned and self.condition_on_policy
         state = reset = None
-        if model.policy_conditioned and k.hidden in tensordict.keys(True):
+        if conditioned and k.hidden in tensordict.keys(True):
             time_dim = obs.ndim - 2
             state = TensorDict({"hidden": tensordict.get(k.hidden).select(time_dim, 0),
                                 "embedding": tensordict.get(k.embedding).select(time_dim, 0)},
                                batch_size=obs.shape[:-2])
             if k.is_init in tensordict.keys(True):  # rows whose chunk starts a new episode
                 reset = tensordict.get(k.is_init).reshape(steps).select(time_dim, 0)
-        embeddings, last_state = model.sequence(obs, action, state, reset)
+        if model.policy_conditioned and not conditioned:  # warm-up: the start embedding at every step
+            embeddings, last_state = model.initial_state(steps).get("embedding").detach(), None
+        else:
+            embeddings, last_state = model.sequence(obs, action, state, reset)
         pred = model.predict(obs, action, embeddings)
         target = model.normalize_targets(
             obs, tensordict.get(k.next_observation), tensordict.get(k.reward)
@@ -178,7 +188,7 @@ class PCMLoss(LossModule):
         weight = mask.to(obs.dtype)
         totals = torch.stack([_member_totals(dyn_weight, K), _member_totals(weight, K)])
         decoded = (slice(None),) * (obs.ndim - 2) + (slice(None, None, self.action_stride),)
-        if model.policy_conditioned and self.action_stride > 1:
+        if conditioned and self.action_stride > 1:
             totals = torch.cat([totals, _member_totals(weight[decoded], K)[None]])
         chain = None
         if self.rollout_steps > 1:
@@ -205,7 +215,7 @@ class PCMLoss(LossModule):
         if chain is not None:  # each horizon's members' means, averaged over the horizons
             horizons = [_member_means(err, w, total).sum() for (err, w), total in zip(chain, totals[-len(chain):])]
             out["loss_rollout"] = self.rollout_weight * torch.stack(horizons).mean()
-        if model.policy_conditioned:
+        if conditioned:
             dist = model.decode(obs[decoded], embeddings[decoded])
             margin = 1e-3 * (model.action_high - model.action_low)
             clamped = torch.maximum(torch.minimum(action[decoded], model.action_high - margin),

@@ -143,6 +143,15 @@ class TrainingBatches:
         self.batch = self.gather(indices, longest)
         self.positions, self.state = positions, state
 
+    def burn_in(self) -> None:
+        """Compute every row's carried encoder state from its episode's start (after an encoder
+        warm-up, which carries none)."""
+        if self.batch is None:
+            return
+        positions = (self.mine(self.positions) if self.streams
+                     else torch.full(self.batch.shape[:-1], self.positions, device=self.lengths.device))
+        self.state = burn_in_state(self.model, self.batch, positions, self.config.chunk_len)
+
     def gather(self, indices: torch.Tensor, length: int) -> TensorDictBase:
         """Training episodes ``indices`` (any shape), padded or cut to ``length`` steps."""
         if self.data is not None:

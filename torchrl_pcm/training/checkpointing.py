@@ -46,6 +46,9 @@ class CheckpointMixin:
             "member_scores": self.member_scores,
             "best_state": self.best_state,
             "bad_evals": self.bad_evals,
+            "warmup_end": self.warmup_end,
+            # a run stopped right at the warm-up's end has not switched yet: the next update does
+            "condition_on_policy": self.loss.condition_on_policy,
             "history": self.history,
             "torch_rng": torch.get_rng_state(),
             "sampler_rng": self.generator.get_state(),
@@ -105,8 +108,11 @@ class CheckpointMixin:
         distributed = distributed_context(distributed)
         if distributed is not None:
             model.to(distributed.device)
-        # checkpoints from before action_stride decoded every step; they resume as they trained
-        saved = {"action_stride": 1, **payload["trainer_config"]}
+        # checkpoints from before action_stride decoded every step, and had no encoder warm-up;
+        # they resume as they trained
+        saved = {"action_stride": 1, "encoder_warmup": 0, **payload["trainer_config"]}
+        # a warm-up given as a fraction ends where it did, whatever max_updates the resume raises
+        saved["encoder_warmup"] = TrainingConfig(**saved).warmup_updates
         config = TrainingConfig(**{**saved, **config_overrides})
         trainer = cls(model, dataset, config, out_dir=out_dir if out_dir is not None else Path(path).parent,
                       distributed=distributed)
@@ -126,6 +132,9 @@ class CheckpointMixin:
         trainer.member_scores = payload.get("member_scores", torch.tensor([payload["best_score"]],
                                                                           dtype=torch.float64))
         trainer.bad_evals = payload["bad_evals"]
+        trainer.warmup_end = payload.get("warmup_end", trainer.config.warmup_updates)
+        trainer.loss.condition_on_policy = trainer._holdout_loss.condition_on_policy = payload.get(
+            "condition_on_policy", True)
         trainer.history = list(payload["history"])
         torch.set_rng_state(payload["torch_rng"])
         trainer.generator.set_state(payload["sampler_rng"])

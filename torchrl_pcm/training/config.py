@@ -81,6 +81,18 @@ class TrainingConfig:
             always depends on the whole history either way.
         lr_schedule: ``"constant"``, or ``"cosine"``: from ``lr`` at the first update down to
             ``lr / 10`` at ``max_updates`` along a half cosine (:meth:`learning_rate`).
+        encoder_warmup: PCM: the first updates train the dynamics alone, each step reading the
+            encoder's start embedding (``PCMLoss(condition_on_policy=False)``), at about a PAM
+            update's cost; then the dynamics' weights on z are folded into their bias (the
+            model predicts as warmed), every stream's encoder state is computed from its
+            episode's start and the whole model trains. A float in ``[0, 1)``: that fraction of
+            ``max_updates`` (0.6 reached a lower holdout error at the same CPU time on the Hopper
+            and HalfCheetah zoo data at the benchmark's CPU sizes, but not on the quickstart's
+            smaller data at the paper's sizes, see docs/benchmarks.md); an int: that many
+            updates; ``0`` (default): none. The warm-up's holdout checks score the dynamics
+            on the start embedding and keep the best weights; ``patience`` checks without gain end
+            the warm-up (not the run), and the whole model starts from its best weights, folded; a
+            run that ends inside it returns them. :attr:`warmup_updates` is the count.
 
     Examples:
         >>> TrainingConfig(max_updates=100, lr=3e-4).max_updates
@@ -116,11 +128,25 @@ class TrainingConfig:
     distributed_sampling: str = "independent"
     batch_composition: str = "streams"
     lr_schedule: str = "constant"
+    encoder_warmup: int | float = 0
 
     @classmethod
     def gpu(cls, **overrides) -> TrainingConfig:
         """A larger budget for a GPU: the paper's lr and far more updates."""
         return cls(**{"lr": 3e-4, "max_updates": 100_000, "eval_every": 1000, "patience": 20, **overrides})
+
+    @property
+    def warmup_updates(self) -> int:
+        """The encoder warm-up's length in updates.
+
+        Examples:
+            >>> TrainingConfig(max_updates=1000, encoder_warmup=0.6).warmup_updates
+            600
+            >>> TrainingConfig(max_updates=1000, encoder_warmup=250).warmup_updates
+            250
+        """
+        w = self.encoder_warmup
+        return w if isinstance(w, int) else int(w * self.max_updates)
 
     def learning_rate(self, updates: int) -> float:
         """The learning rate of the update after ``updates`` updates.
@@ -156,5 +182,9 @@ class TrainingConfig:
                              f"got {self.batch_composition!r}")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"TrainingConfig.lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
+        w = self.encoder_warmup
+        if isinstance(w, bool) or not isinstance(w, (int, float)) or w < 0 or (isinstance(w, float) and w >= 1):
+            raise ValueError("TrainingConfig.encoder_warmup must be a fraction of max_updates in [0, 1) or a "
+                             f"count of updates (an int >= 0), got {w!r}")
         if not 0.0 < self.holdout_fraction < 1.0:
             raise ValueError(f"holdout_fraction must be in (0, 1), got {self.holdout_fraction}")

@@ -10,6 +10,7 @@ of :mod:`~torchrl_pcm.training.validation`), copies each improved member's weigh
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 
@@ -19,7 +20,14 @@ from tensordict import TensorDictBase
 from torchrl_pcm.keys import MASK
 from torchrl_pcm.training.validation import replay_errors
 
-__all__ = ["HoldoutMixin"]
+__all__ = ["HoldoutMixin", "fold_start_embedding"]
+
+
+@torch.no_grad()
+def fold_start_embedding(model) -> None:
+    """Fold a PCM's dynamics weights on z into their bias at the encoder's start embedding: the
+    model then predicts as an encoder warm-up trained it, whatever z the encoder gives."""
+    model.dynamics.absorb_condition(model.initial_state([model.ensemble_size]).get("embedding"))
 
 
 class HoldoutMixin:
@@ -74,7 +82,12 @@ class HoldoutMixin:
         t = time.perf_counter()
         mse = self.member_holdout_errors()
         metric = self.config.selection_metric
-        scores = mse if metric == "dynamics_mse" else replay_errors(self.model, self._holdout_episodes())[metric]
+        warming = self.in_warmup
+        scored = self.model
+        if metric != "dynamics_mse" and warming:  # replayed as they predict once folded, as the MSE scores them
+            scored = copy.deepcopy(self.model)
+            fold_start_embedding(scored)
+        scores = mse if metric == "dynamics_mse" else replay_errors(scored, self._holdout_episodes())[metric]
         score = float(scores.mean())
         self.time_in_eval += time.perf_counter() - t
         if not math.isfinite(score):
@@ -92,16 +105,21 @@ class HoldoutMixin:
         self.history.append(entry)
         self._log({f"holdout/{metric}": score} if metric == "dynamics_mse"
                   else {"holdout/dynamics_mse": entry["holdout_mse"], f"holdout/{metric}": score})
+        if warming:  # scored on the start embedding: what the weights predict once folded
+            entry["warmup"] = True
         improved = scores < self.member_scores
         if bool(improved.any()):
             self._keep_best(improved)
             self.member_scores = torch.where(improved, scores, self.member_scores)
             self.best_score = float(self.member_scores.mean())
             self.bad_evals = 0
-            if self.out_dir is not None and self._is_main():
+            if self.out_dir is not None and self._is_main() and not warming:  # a warm-up's is written folded
                 self.model.save(self.out_dir / "best.pt", state_dict=self.best_state)
         else:
             self.bad_evals += 1
+        if warming and self.bad_evals >= self.config.patience:
+            self.warmup_end = self.updates  # the dynamics alone stopped improving: the whole model trains next
+            return False
         return self.bad_evals >= self.config.patience
 
     def _keep_best(self, improved: torch.Tensor) -> None:

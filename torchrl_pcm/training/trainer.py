@@ -26,7 +26,7 @@ from torchrl_pcm.training.batches import TrainingBatches
 from torchrl_pcm.training.checkpointing import CheckpointMixin, data_fingerprint
 from torchrl_pcm.training.config import TrainingConfig
 from torchrl_pcm.training.distributed import distributed_context, rank_seed
-from torchrl_pcm.training.holdout import HoldoutMixin
+from torchrl_pcm.training.holdout import HoldoutMixin, fold_start_embedding
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
 __all__ = ["WorldModelTrainer", "as_dataset", "data_fingerprint"]
@@ -124,6 +124,9 @@ class WorldModelTrainer(HoldoutMixin, CheckpointMixin):
         self.elites: list[int] | None = None  # the members kept by num_elites, when it pruned
         self.best_state: dict | None = None
         self.bad_evals = 0
+        #: the update the encoder warm-up ends at: config.warmup_updates, or earlier when its
+        #: holdout checks stop improving for `patience` checks
+        self.warmup_end = config.warmup_updates
         self.history: list[dict] = []
         self.logger = None
         # time accounting, for the training benchmark: optimizer work vs holdout evaluation
@@ -140,6 +143,10 @@ class WorldModelTrainer(HoldoutMixin, CheckpointMixin):
         if c.batch_episodes < d.world_size:
             raise ValueError(f"TrainingConfig.batch_episodes={c.batch_episodes} is smaller than the "
                              f"{d.world_size} processes: every rank needs at least one episode per batch")
+        if self.model.policy_conditioned and c.warmup_updates > 0:
+            # the warm-up leaves the encoder and decoder without gradients, which DDP does not allow
+            raise ValueError(f"TrainingConfig.encoder_warmup={c.encoder_warmup!r} is not supported across "
+                             "processes yet: train with encoder_warmup=0 (--encoder-warmup 0)")
         if c.distributed_sampling == "independent" and d.rank > 0:
             # after the member pools, which every rank shares: from here on, each rank's own stream
             self.generator.manual_seed(rank_seed(c.seed, d.rank))
@@ -184,8 +191,9 @@ class WorldModelTrainer(HoldoutMixin, CheckpointMixin):
                             losses = self._whole_batch_losses(losses)
                         self._log({f"train/{k}": v.item() for k, v in losses.items()
                                    if isinstance(v, torch.Tensor) and v.ndim == 0})
-                        bar.set_postfix(loss=f"{total_loss(losses).item():.3f}",
-                                        best_holdout="-" if math.isinf(self.best_score) else f"{self.best_score:.4f}")
+                        best = ("warm-up" if self.in_warmup
+                                else "-" if math.isinf(self.best_score) else f"{self.best_score:.4f}")
+                        bar.set_postfix(loss=f"{total_loss(losses).item():.3f}", best_holdout=best)
                     if self.updates % c.eval_every == 0 and self._evaluate():
                         stopped_early = True
                         break
@@ -205,6 +213,8 @@ class WorldModelTrainer(HoldoutMixin, CheckpointMixin):
         if not stopped_early and self.updates % c.eval_every != 0:
             self._evaluate()
         self.save_checkpoint()
+        if self.in_warmup:  # ended inside the warm-up (the checkpoint resumes it as it was): its best weights, folded
+            self._take_warmup_best()
         if self.best_state is not None:
             self.model.load_state_dict(self.best_state)
         self._keep_elites()
@@ -214,6 +224,7 @@ class WorldModelTrainer(HoldoutMixin, CheckpointMixin):
 
     def _update(self) -> TensorDictBase:
         self.model.train()
+        self._condition_on_policy(self.updates >= self.warmup_end)
         chunk = self.batches.next_chunk()
         t = time.perf_counter()
         losses = self.loss(chunk) if self._ddp is None else self._ddp(chunk)
@@ -239,9 +250,40 @@ class WorldModelTrainer(HoldoutMixin, CheckpointMixin):
         self.optimizer.step()
         self.time_in_model += time.perf_counter() - t
         self.transitions_seen += int(chunk.get(MASK).sum())
-        self.batches.advance(losses.get("pcm") if self.model.policy_conditioned else None)
+        self.batches.advance(losses.get("pcm", None))
         self.updates += 1
         return losses
+
+    @property
+    def in_warmup(self) -> bool:
+        """Whether the last update trained a PCM's dynamics alone (the encoder warm-up)."""
+        return self.model.policy_conditioned and not self.loss.condition_on_policy
+
+    def _condition_on_policy(self, on: bool) -> None:
+        """Switch the encoder warm-up off (or on, resuming inside it). Its holdout checks score the
+        dynamics on the start embedding, and its best weights are kept as any others. Leaving it,
+        the whole model starts from those best weights with the dynamics' weights on z folded into
+        their bias (:meth:`_take_warmup_best`), so it predicts as they did whatever the
+        untrained encoder says, and the patience count restarts; every row's encoder state is
+        computed from its episode's start, as a fresh stream's is."""
+        if not self.model.policy_conditioned or on == self.loss.condition_on_policy:
+            return
+        self.loss.condition_on_policy = self._holdout_loss.condition_on_policy = on
+        if on:
+            self._take_warmup_best()
+            self.bad_evals = 0
+            self.batches.burn_in()
+
+    def _take_warmup_best(self) -> None:
+        """Load the best weights so far (the warm-up's) and fold the dynamics' weights on z into
+        their bias at the start embedding; they are then the best weights, folded."""
+        if self.best_state is not None:
+            self.model.load_state_dict(self.best_state)
+        fold_start_embedding(self.model)
+        if self.best_state is not None:
+            self._keep_best(torch.ones(self.model.ensemble_size, dtype=torch.bool))
+            if self.out_dir is not None and self._is_main():
+                self.model.save(self.out_dir / "best.pt", state_dict=self.best_state)
 
     def _whole_batch_losses(self, losses: TensorDictBase) -> TensorDict:
         """The whole batch's scalar losses, summed from every rank's shares (for logging)."""
