@@ -94,6 +94,21 @@ def _add_batch_args(p) -> None:
     p.add_argument("--action-stride", type=int, default=None, metavar="S",
                    help="score the decoder's action reconstruction at every S-th step of a chunk only "
                         f"(default {TrainingConfig.action_stride}; 1: every step, as the paper)")
+    p.add_argument("--encoder-warmup", type=_count_or_fraction, default=None, metavar="W",
+                   help="PCM: train the dynamics alone, on the encoder's start embedding, for the first "
+                        "updates, at about a PAM update's cost: a fraction of --max-updates (e.g. 0.6) or a "
+                        f"count (e.g. 600; 0: none; default {TrainingConfig.encoder_warmup})")
+
+
+def _count_or_fraction(text: str) -> int | float:
+    """``"600"`` -> 600 (updates), ``"0.6"`` -> 0.6 (a fraction)."""
+    try:
+        return int(text)
+    except ValueError:
+        try:
+            return float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a count or a fraction, got {text!r}") from None
 
 
 def build_parser() -> argparse.ArgumentParser:
