@@ -42,6 +42,23 @@ from torchrl_pcm.evaluation import evaluate
 from torchrl_pcm.metrics import absolute_error, rank_correlation, regret_at_k
 from torchrl_pcm.training import TrainingConfig, WorldModelTrainer, build_model
 
+#: `cost`'s name for the encoder warm-up phase of a setting with ``encoder_warmup`` (its own price)
+_WARMUP = " warm-up"
+
+
+def _recorded_config(record: dict) -> dict:
+    """The TrainingConfig fields a record ran with (records from before encoder_warmup existed ran
+    without one; the oldest kept only the overrides of the defaults of their time)."""
+    return {"encoder_warmup": 0, **record.get("config", record["overrides"])}
+
+
+def _warmup(record: dict) -> int:
+    """The updates of a record's encoder warm-up (0 for PAM, which has none)."""
+    if record["method"] != "PCM":
+        return 0
+    fields = {k: v for k, v in _recorded_config(record).items() if k in TrainingConfig.__dataclass_fields__}
+    return TrainingConfig(**{"logger": None, **fields}).warmup_updates
+
 
 def _pairs(items: list[str]) -> dict:
     """``["a=1", "b=x"]`` -> ``{"a": 1, "b": "x"}``."""
@@ -67,7 +84,9 @@ class _MarkingTrainer(WorldModelTrainer):
     def _evaluate(self) -> bool:
         stop = super()._evaluate()
         if self.updates in self.marks:
-            self.snapshots[self.updates] = (copy.deepcopy(self.best_state), self.history[-1]["cpu_s"])
+            # before any kept check (a warm-up's marks, which the report leaves out): the current weights
+            best = self.best_state if self.best_state is not None else self.model.state_dict()
+            self.snapshots[self.updates] = (copy.deepcopy(best), self.history[-1]["cpu_s"])
         return stop
 
 
@@ -155,11 +174,16 @@ def cost(args) -> None:
         r = json.loads(p.read_text())
         settings.setdefault((r["setting"], r["method"]), r)
     trainers = {}
-    for key, r in settings.items():  # the recorded settings, without evaluations
+    for (setting, method), r in settings.items():  # the recorded settings, without evaluations
         # records from before "config" was kept hold the overrides of the defaults of their time
-        overrides = {**r.get("config", r["overrides"]), "max_updates": 10**9, "eval_every": 10**9}
-        model, config = _setting(dataset, r["method"], 0, r.get("model", CPU_MODEL), overrides)
-        trainers[key] = WorldModelTrainer(model, dataset, config)
+        overrides = {**_recorded_config(r), "max_updates": 10**9, "eval_every": 10**9}
+        phases = {method: 0}
+        if method == "PCM" and _warmup(r):  # its two phases cost differently: time each
+            phases[method + _WARMUP] = 10**9
+        for name, warmup in phases.items():
+            model, config = _setting(dataset, method, 0, r.get("model", CPU_MODEL),
+                                     {**overrides, "encoder_warmup": warmup})
+            trainers[(setting, name)] = WorldModelTrainer(model, dataset, config)
     times = time_updates(trainers, args.updates, args.rounds)
     base = np.median(times.get(tuple(args.reference), next(iter(times.values()))))
     print(f"| setting | method | CPU ms / update | relative to {' '.join(args.reference)} |")
@@ -175,6 +199,11 @@ def cost(args) -> None:
 
 def report(args) -> None:
     records = [json.loads(p.read_text()) for p in sorted(args.out.glob("*-seed*.json"))]
+    # an encoder warm-up's marks snapshot its weights unfolded (the model in use reads the untrained
+    # encoder's z), and its checks scored them so before 2026-12-22's fold: both left out
+    for r in records:
+        r["history"] = [h for h in r["history"] if h["updates"] > _warmup(r)]
+        r["marks"] = [m for m in r["marks"] if m["updates"] > _warmup(r)]
     groups: dict[tuple, list] = {}
     for r in records:
         groups.setdefault((r["setting"], r["method"]), []).append(r)
@@ -186,8 +215,11 @@ def report(args) -> None:
                 print(f"note: {setting} {method} is not in {cost_file}: its runs' own CPU-seconds are used")
                 continue
             for r in rs:
+                warmup = _warmup(r)
+                warm_ms = ms.get(f"{setting} {method}{_WARMUP}", 0.0)
                 for h in r["history"] + r["marks"]:
-                    h["cpu_s"] = h["updates"] * ms[f"{setting} {method}"] / 1e3
+                    u = h["updates"]
+                    h["cpu_s"] = (min(u, warmup) * warm_ms + max(u - warmup, 0) * ms[f"{setting} {method}"]) / 1e3
         print(f"CPU-s: updates x the ms per update in {cost_file}\n")
     print("| setting | method | seeds | updates | CPU-s | best holdout MSE | OPE abs. error | Spearman | regret@1 |")
     print("|---|---|---|---|---|---|---|---|---|")

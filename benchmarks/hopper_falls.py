@@ -1,0 +1,133 @@
+"""Why do imagined hoppers fall early? Termination by rule or by a learned head, mean or sampled.
+
+    PYTHONPATH=. python benchmarks/hopper_falls.py --run /tmp/cal/hopper --out /tmp/falls --seeds 0 1 2
+
+``--run`` is a finished ``torchrl-pcm benchmark`` run on Hopper-v5 (its saved dataset and true
+values are reused). For each seed a PCM with a learned termination head
+(``WorldModelConfig(learned_termination=True)``, the benchmark's CPU sizes, today's training
+defaults but no encoder warm-up unless ``--encoder-warmup``, ``--updates`` updates, no early
+stopping) is trained and saved under ``--out`` (a saved
+one is reused). Each model then estimates every target four ways: termination by the task's rule
+or by the learned head, with mean or sampled predictions. The script prints, per way, the
+normalised absolute OPE error and Spearman over seeds, then each target's imagined episode length
+against the real one, and, for the rule with mean predictions, which of the rule's conditions
+ended the imagined episodes (height ``obs[0] <= 0.7``, angle ``|obs[1]| >= 0.2``, a state entry
+``|obs[1:]| >= 100``; an episode can break several at once). The true values only score; nothing
+is chosen on them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from torchrl_pcm.benchmark import CPU_MODEL, make_policies
+from torchrl_pcm.data import TrajectoryDataset
+from torchrl_pcm.envs import termination_fn
+from torchrl_pcm.evaluation import evaluate
+from torchrl_pcm.metrics import absolute_error, rank_correlation
+from torchrl_pcm.training import TrainingConfig, WorldModelTrainer, build_model
+from torchrl_pcm.world_model import PolicyConditionedWorldModel
+
+WAYS = {"rule, mean": ("rule", False), "rule, sampled": ("rule", True),
+        "learned head, mean": ("model", False), "learned head, sampled": ("model", True)}
+CAUSES = ("height", "angle", "state range")
+
+
+class CauseCounter:
+    """The Hopper rule, counting which of its conditions each newly terminated row broke."""
+
+    def __init__(self, env_id: str):
+        self.rule = termination_fn(env_id)
+        self.counts = dict.fromkeys(CAUSES, 0)
+        self.ended = 0
+
+    def __call__(self, obs: torch.Tensor) -> torch.Tensor:
+        done = self.rule(obs).reshape(obs.shape[:-1])
+        broken = {"height": obs[..., 0] <= 0.7, "angle": obs[..., 1].abs() >= 0.2,
+                  "state range": (obs[..., 1:].abs() >= 100).any(-1)}
+        # finished rows leave the batch (compact rollouts), so each row is counted once
+        self.ended += int(done.sum())
+        for cause, mask in broken.items():
+            self.counts[cause] += int((done & mask).sum())
+        return done
+
+
+def trained_model(dataset, seed: int, updates: int, warmup, out: Path) -> PolicyConditionedWorldModel:
+    path = out / f"pcm-termhead-seed{seed}.pt"
+    if path.exists():
+        return PolicyConditionedWorldModel.load(path).eval()
+    torch.manual_seed(seed)
+    model = build_model(dataset, policy_conditioned=True, learned_termination=True, **CPU_MODEL)
+    config = TrainingConfig(max_updates=updates, patience=10**6, seed=seed, logger=None, checkpoint_every=0,
+                            encoder_warmup=warmup, progress=False)
+    WorldModelTrainer(model, dataset, config).fit()
+    model.save(path)
+    return model.eval()
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--run", type=Path, required=True)
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--updates", type=int, default=5000)
+    parser.add_argument("--encoder-warmup", type=float, default=0.0,
+                        help="TrainingConfig.encoder_warmup (default 0, as the recorded runs)")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    truth = json.loads((args.run / "truth.json").read_text())
+    settings = truth["settings"]
+    if not settings["env_id"].startswith("Hopper"):
+        raise SystemExit(f"{args.run} is a {settings['env_id']} run; this script reads Hopper's rule")
+    names = settings["targets"]
+    true_v = [truth["values"][n]["value"] for n in names]
+    true_len = [truth["values"][n]["mean_length"] for n in names]
+    dataset = TrajectoryDataset.load(args.run / "data")
+    args.out.mkdir(parents=True, exist_ok=True)
+    results = {way: {"error": [], "spearman": [], "lengths": []} for way in WAYS}
+    causes = []
+    for seed in args.seeds:
+        model = trained_model(dataset, seed, args.updates, args.encoder_warmup, args.out)
+        for way, (termination, sample) in WAYS.items():
+            counter = CauseCounter(settings["env_id"]) if way == "rule, mean" else None
+            est = evaluate(model, make_policies(names, settings["env_id"], settings["policy_dir"]),
+                           num_rollouts=10, max_steps=settings["max_steps"], gamma=settings["gamma"],
+                           seed=seed, initial_observations=dataset, env_id=settings["env_id"],
+                           termination=counter or termination, sample=sample, progress=False)
+            values = [est[n].value for n in names]
+            results[way]["error"].append(absolute_error(true_v, values))
+            results[way]["spearman"].append(rank_correlation(true_v, values))
+            results[way]["lengths"].append([est[n].mean_length for n in names])
+            if counter is not None:
+                causes.append({c: n / max(counter.ended, 1) for c, n in counter.counts.items()})
+            print(f"seed {seed}, {way}: OPE error {results[way]['error'][-1]:.3f}", flush=True)
+    (args.out / "falls.json").write_text(json.dumps({"targets": names, "true_lengths": true_len,
+                                                     "results": results, "causes": causes}, indent=1))
+
+    def cell(xs, fmt=".3f"):
+        return f"{np.mean(xs):{fmt}} ± {np.std(xs):{fmt}}"
+
+    print(f"\n{len(args.seeds)} seeds, {args.updates} updates each\n")
+    print("| termination, predictions | OPE abs. error | Spearman |")
+    print("|---|---|---|")
+    for way, r in results.items():
+        print(f"| {way} | {cell(r['error'])} | {cell(r['spearman'])} |")
+    print("\nMean imagined episode length (mean over seeds) against the real one:\n")
+    print("| target | real | " + " | ".join(WAYS) + " |")
+    print("|---|---|" + "---|" * len(WAYS))
+    for i, name in enumerate(names):
+        lengths = [np.mean([seed_lengths[i] for seed_lengths in results[way]["lengths"]]) for way in WAYS]
+        print(f"| {name} | {true_len[i]:.0f} | " + " | ".join(f"{x:.0f}" for x in lengths) + " |")
+    print("\nRule, mean predictions: share of the ended imagined episodes that broke each condition:\n")
+    print("| " + " | ".join(CAUSES) + " |")
+    print("|" + "---|" * len(CAUSES))
+    print("| " + " | ".join(cell([c[k] for c in causes], ".2f") for k in CAUSES) + " |")
+
+
+if __name__ == "__main__":
+    main()
