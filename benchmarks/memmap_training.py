@@ -3,7 +3,7 @@
     PYTHONPATH=. python benchmarks/memmap_training.py --sizes 1000000 10000000 --updates 300
 
 Writes synthetic Hopper-shaped datasets (11-d observations, 3-d actions, episodes of 200-1000
-steps) to ``--data-dir`` with :class:`~torchrl_pcm.data.storage.DatasetWriter`, one part of
+steps) to ``--data-dir`` with :class:`~torchrl_pcm.data.writer.DatasetWriter`, one part of
 100 episodes at a time, then trains on each in a fresh process (``TrajectoryDataset.load(...,
 mmap=True)``, the CPU model sizes, one thread), so that each process's peak RSS
 (``getrusage``'s ``ru_maxrss``) is its own. With ``--in-memory`` the smallest size is also

@@ -21,7 +21,7 @@ from tests import ddp_worker
 from tests.data.helpers import transitions
 from torchrl_pcm.data import DatasetInfo, TrajectoryDataset
 from torchrl_pcm.data.memmap import MemmapTrajectoryDataset
-from torchrl_pcm.data.storage import DatasetWriter
+from torchrl_pcm.data.writer import DatasetWriter
 from torchrl_pcm.training import TrainingConfig, WorldModelTrainer, build_model, data_fingerprint
 
 REPO = Path(__file__).resolve().parents[1]

@@ -1,7 +1,7 @@
 """The world model's file format: what a checkpoint holds, and how each format version is read.
 
 Format 1 held single models; format 2 (ensembles) gives every weight a leading member dimension.
-A format-1 file loads as a one-member model (:meth:`PolicyConditionedWorldModel.upgrade_state_dict
+A diverged model's weights are never written (:func:`check_finite_weights`). A format-1 file loads as a one-member model (:meth:`PolicyConditionedWorldModel.upgrade_state_dict
 <torchrl_pcm.PolicyConditionedWorldModel.upgrade_state_dict>`).
 """
 
@@ -10,7 +10,9 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Mapping
 
-__all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "checkpoint_payload", "model_from_payload"]
+import torch
+
+__all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "check_finite_weights", "checkpoint_payload", "model_from_payload"]
 
 CHECKPOINT_FORMAT = "torchrl-pcm/world-model"
 #: 2 added ensembles (a leading member dimension on every weight); format-1 files still load
@@ -66,3 +68,23 @@ def model_from_payload(cls, payload: Mapping, source: str = "<dict>"):
     except (TypeError, KeyError, RuntimeError, ValueError) as err:
         raise ValueError(f"{source}: checkpoint does not match this model class: {err}") from err
     return model
+
+
+def check_finite_weights(state_dict: Mapping, when: str = "") -> None:
+    """Raise ``FloatingPointError`` naming the NaN/inf entries of ``state_dict`` (the observation
+    bounds may be infinite: an unbounded state entry).
+
+    Examples:
+        >>> check_finite_weights({"w": torch.ones(2), "obs_high": torch.tensor([float("inf")])})
+        >>> check_finite_weights({"w": torch.tensor([float("nan")])}, "update 3")
+        Traceback (most recent call last):
+        ...
+        FloatingPointError: the model has non-finite values at update 3 in ['w']: a diverged model is never saved
+    """
+    bad = [k for k, v in state_dict.items() if v.is_floating_point()
+           and not bool(torch.isfinite(v).all()) and k not in ("obs_low", "obs_high")]
+    if bad:
+        raise FloatingPointError(
+            f"the model has non-finite values{' at ' + when if when else ''} in {bad[:5]}"
+            f"{' ...' if len(bad) > 5 else ''}: a diverged model is never saved"
+        )

@@ -24,6 +24,7 @@ from torchrl.modules import TanhNormal
 from torchrl_pcm.checkpoint import (  # noqa: F401 (importable here, as before)
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,
+    check_finite_weights,
     checkpoint_payload,
     model_from_payload,
 )
@@ -350,13 +351,7 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
 
     def check_finite(self, when: str = "", state_dict: Mapping | None = None) -> None:
         """Raise ``FloatingPointError`` if a weight or statistic is NaN/inf (a diverged model)."""
-        bad = [k for k, v in (state_dict or self.state_dict()).items() if v.is_floating_point()
-               and not bool(torch.isfinite(v).all()) and k not in ("obs_low", "obs_high")]
-        if bad:
-            raise FloatingPointError(
-                f"the model has non-finite values{' at ' + when if when else ''} in {bad[:5]}"
-                f"{' ...' if len(bad) > 5 else ''}: a diverged model is never saved"
-            )
+        check_finite_weights(state_dict or self.state_dict(), when)
 
     def save(self, path: str | os.PathLike, state_dict: Mapping | None = None) -> Path:
         """Write the model (or ``state_dict``, weights of this architecture) atomically

@@ -20,7 +20,7 @@ from torchrl_pcm.data.dataset import (
 from torchrl_pcm.data.info import DatasetInfo
 from torchrl_pcm.data.memmap import MemmapTrajectoryDataset
 from torchrl_pcm.data.replay_run import collect_training_run
-from torchrl_pcm.data.storage import DatasetWriter
+from torchrl_pcm.data.writer import DatasetWriter
 
 __all__ = [
     "EPISODE_INDEX_KEY",

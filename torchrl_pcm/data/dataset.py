@@ -338,7 +338,7 @@ class TrajectoryDataset:
         Examples:
             >>> # ds.save("runs/hopper-data"); ds2 = TrajectoryDataset.load("runs/hopper-data")
         """
-        from torchrl_pcm.data.storage import save_dataset
+        from torchrl_pcm.data.writer import save_dataset
 
         return save_dataset(self, directory, overwrite=overwrite)
 
@@ -348,7 +348,7 @@ class TrajectoryDataset:
 
         Args:
             directory: a directory written by :meth:`save` or
-                :class:`~torchrl_pcm.data.storage.DatasetWriter`.
+                :class:`~torchrl_pcm.data.writer.DatasetWriter`.
             mmap: map the files instead of reading them into memory: a
                 :class:`~torchrl_pcm.data.memmap.MemmapTrajectoryDataset` with the same
                 episodes, for data larger than RAM (training then reads only the episodes it

@@ -61,7 +61,7 @@ class MemmapTrajectoryDataset(TrajectoryDataset):
 
     Args:
         directory: a directory written by :meth:`TrajectoryDataset.save` or
-            :class:`~torchrl_pcm.data.storage.DatasetWriter` (the files must be little-endian,
+            :class:`~torchrl_pcm.data.writer.DatasetWriter` (the files must be little-endian,
             as they are written).
 
     Raises:
