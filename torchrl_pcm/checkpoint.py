@@ -1,8 +1,9 @@
 """The world model's file format: what a checkpoint holds, and how each format version is read.
 
 Format 1 held single models; format 2 (ensembles) gives every weight a leading member dimension.
-A diverged model's weights are never written (:func:`check_finite_weights`). A format-1 file loads as a one-member model (:meth:`PolicyConditionedWorldModel.upgrade_state_dict
-<torchrl_pcm.PolicyConditionedWorldModel.upgrade_state_dict>`).
+A format-1 file loads as a one-member model (:meth:`PolicyConditionedWorldModel.upgrade_state_dict
+<torchrl_pcm.PolicyConditionedWorldModel.upgrade_state_dict>`). A diverged model's weights are
+never written (:func:`check_finite_weights`).
 """
 
 from __future__ import annotations
