@@ -5,9 +5,9 @@
 ``--run`` is a finished ``torchrl-pcm benchmark`` run on Hopper-v5 (its saved dataset and true
 values are reused). For each seed a PCM with a learned termination head
 (``WorldModelConfig(learned_termination=True)``, the benchmark's CPU sizes, today's training
-defaults but no encoder warm-up unless ``--encoder-warmup``, ``--updates`` updates, no early
-stopping) is trained and saved under ``--out`` (a saved
-one is reused). Each model then estimates every target four ways: termination by the task's rule
+defaults but no encoder warm-up unless ``--encoder-warmup``, the one-step loss unless
+``--rollout-steps`` asks for the multi-step one, ``--updates`` updates, no early stopping) is
+trained and saved under ``--out`` (a saved one trained with the same settings is reused). Each model then estimates every target four ways: termination by the task's rule
 or by the learned head, with mean or sampled predictions. The script prints, per way, the
 normalised absolute OPE error and Spearman over seeds, then each target's imagined episode length
 against the real one, and, for the rule with mean predictions, which of the rule's conditions
@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -57,17 +58,25 @@ class CauseCounter:
         return done
 
 
-def trained_model(dataset, seed: int, updates: int, warmup, out: Path) -> PolicyConditionedWorldModel:
-    path = out / f"pcm-termhead-seed{seed}.pt"
+def trained_model(dataset, seed: int, updates: int, warmup, rollout_steps: int,
+                  out: Path) -> tuple[PolicyConditionedWorldModel, dict]:
+    """The seed's model, its training's CPU-seconds (this process's, load included) and its best
+    behaviour-policy holdout score (what chose its kept weights)."""
+    path = out / f"pcm-termhead-u{updates}-w{warmup:g}-r{rollout_steps}-seed{seed}.pt"
+    record_path = path.with_suffix(".json")
     if path.exists():
-        return PolicyConditionedWorldModel.load(path).eval()
+        return PolicyConditionedWorldModel.load(path).eval(), json.loads(record_path.read_text())
     torch.manual_seed(seed)
     model = build_model(dataset, policy_conditioned=True, learned_termination=True, **CPU_MODEL)
     config = TrainingConfig(max_updates=updates, patience=10**6, seed=seed, logger=None, checkpoint_every=0,
-                            encoder_warmup=warmup, progress=False)
-    WorldModelTrainer(model, dataset, config).fit()
+                            encoder_warmup=warmup, rollout_steps=rollout_steps, progress=False)
+    start = time.process_time()
+    trainer = WorldModelTrainer(model, dataset, config)
+    trainer.fit()
+    record = {"train_cpu_s": time.process_time() - start, "holdout": trainer.best_score}
     model.save(path)
-    return model.eval()
+    record_path.write_text(json.dumps(record))
+    return model.eval(), record
 
 
 def main():
@@ -78,6 +87,9 @@ def main():
     parser.add_argument("--updates", type=int, default=5000)
     parser.add_argument("--encoder-warmup", type=float, default=0.0,
                         help="TrainingConfig.encoder_warmup (default 0, as the recorded runs)")
+    parser.add_argument("--rollout-steps", type=int, default=1,
+                        help="TrainingConfig.rollout_steps: 1 (default) the one-step loss, k > 1 the model fed "
+                             "its own predictions for k steps")
     args = parser.parse_args()
     torch.set_num_threads(1)
     truth = json.loads((args.run / "truth.json").read_text())
@@ -90,9 +102,10 @@ def main():
     dataset = TrajectoryDataset.load(args.run / "data")
     args.out.mkdir(parents=True, exist_ok=True)
     results = {way: {"error": [], "spearman": [], "lengths": []} for way in WAYS}
-    causes = []
+    causes, training = [], []
     for seed in args.seeds:
-        model = trained_model(dataset, seed, args.updates, args.encoder_warmup, args.out)
+        model, record = trained_model(dataset, seed, args.updates, args.encoder_warmup, args.rollout_steps, args.out)
+        training.append(record)
         for way, (termination, sample) in WAYS.items():
             counter = CauseCounter(settings["env_id"]) if way == "rule, mean" else None
             est = evaluate(model, make_policies(names, settings["env_id"], settings["policy_dir"]),
@@ -107,12 +120,15 @@ def main():
                 causes.append({c: n / max(counter.ended, 1) for c, n in counter.counts.items()})
             print(f"seed {seed}, {way}: OPE error {results[way]['error'][-1]:.3f}", flush=True)
     (args.out / "falls.json").write_text(json.dumps({"targets": names, "true_lengths": true_len,
-                                                     "results": results, "causes": causes}, indent=1))
+                                                     "results": results, "causes": causes,
+                                                     "training": training}, indent=1))
 
     def cell(xs, fmt=".3f"):
         return f"{np.mean(xs):{fmt}} ± {np.std(xs):{fmt}}"
 
-    print(f"\n{len(args.seeds)} seeds, {args.updates} updates each\n")
+    print(f"\n{len(args.seeds)} seeds, {args.updates} updates each, rollout_steps={args.rollout_steps}, "
+          f"training {cell([r['train_cpu_s'] for r in training], '.0f')} CPU-s per model, best holdout "
+          f"{cell([r['holdout'] for r in training], '.4f')}\n")
     print("| termination, predictions | OPE abs. error | Spearman |")
     print("|---|---|---|")
     for way, r in results.items():
