@@ -14,6 +14,12 @@ against the real one, and, for the rule with mean predictions, which of the rule
 ended the imagined episodes (height ``obs[0] <= 0.7``, angle ``|obs[1]| >= 0.2``, a state entry
 ``|obs[1:]| >= 100``; an episode can break several at once). The true values only score; nothing
 is chosen on them.
+
+    PYTHONPATH=. python benchmarks/hopper_falls.py --compare /tmp/falls/r1 /tmp/falls/r3 --plot falls.png
+
+compares finished ``--out`` folders (one training setting each, named by the folder): training
+CPU-s, best holdout, the rule-and-mean estimates' error and their imagined episode lengths, as a
+table and, with ``--plot``, a figure.
 """
 
 from __future__ import annotations
@@ -79,10 +85,69 @@ def trained_model(dataset, seed: int, updates: int, warmup, rollout_steps: int,
     return model.eval(), record
 
 
+def cell(xs, fmt=".3f") -> str:
+    return f"{np.mean(xs):{fmt}} ± {np.std(xs):{fmt}}"
+
+
+def compare(folders: list[Path], plot: Path | None) -> None:
+    """One row per ``--out`` folder (rule, mean predictions), and the figure."""
+    runs = {}
+    for folder in folders:
+        path = folder / "falls.json"
+        if not path.is_file():
+            raise SystemExit(f"{path} is missing: {folder} is not a finished hopper_falls.py --out folder")
+        runs[folder.name] = json.loads(path.read_text())
+    print("| setting | training CPU-s | best holdout | OPE abs. error | Spearman | `ppo` imagined steps (real 1000) "
+          "| mean abs(imagined / real length - 1) |")
+    print("|---|---|---|---|---|---|---|")
+    for name, run in runs.items():
+        rule = run["results"]["rule, mean"]
+        lengths = np.asarray(rule["lengths"])  # seeds x targets
+        off = np.abs(lengths / np.asarray(run["true_lengths"]) - 1).mean(1)
+        print(f"| {name} | {cell([t['train_cpu_s'] for t in run['training']], '.0f')} "
+              f"| {cell([t['holdout'] for t in run['training']], '.4f')} | {cell(rule['error'])} "
+              f"| {cell(rule['spearman'])} | {cell(lengths[:, run['targets'].index('ppo')], '.0f')} "
+              f"| {cell(off, '.2f')} |")
+    if plot is None:
+        return
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    for i, (name, run) in enumerate(runs.items()):
+        cpu = [t["train_cpu_s"] for t in run["training"]]
+        rule = run["results"]["rule, mean"]
+        for ax, ys in ((axes[0], [t["holdout"] for t in run["training"]]), (axes[1], rule["error"])):
+            ax.errorbar(np.mean(cpu), np.mean(ys), xerr=np.std(cpu), yerr=np.std(ys), fmt="o", color=f"C{i}",
+                        capsize=3, label=name)
+            ax.scatter(cpu, ys, color=f"C{i}", alpha=0.35, s=12)
+        ratio = np.mean(np.asarray(rule["lengths"]), 0) / np.asarray(run["true_lengths"])
+        x = np.arange(len(ratio))
+        axes[2].bar(x + (i - (len(runs) - 1) / 2) * 0.8 / len(runs), ratio, 0.8 / len(runs), color=f"C{i}",
+                    label=name)
+    axes[0].set(xlabel="training CPU-s", ylabel="best holdout MSE (behaviour policies)",
+                title="holdout error (chooses settings)")
+    axes[1].set(xlabel="training CPU-s", ylabel="normalised abs. OPE error", title="OPE error (only scores)")
+    targets = next(iter(runs.values()))["targets"]
+    axes[2].axhline(1.0, color="k", lw=0.8)
+    axes[2].set_xticks(np.arange(len(targets)), targets, rotation=35, ha="right", fontsize=8)
+    axes[2].set(ylabel="imagined / real episode length", title="episode lengths (rule, mean predictions)")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    plot.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(plot, dpi=110)
+    print(f"plot: {plot}")
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--run", type=Path, required=True)
-    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--compare", type=Path, nargs="+", metavar="OUT",
+                        help="compare finished --out folders instead of training")
+    parser.add_argument("--plot", type=Path, help="with --compare: write the figure here")
+    parser.add_argument("--run", type=Path)
+    parser.add_argument("--out", type=Path)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--updates", type=int, default=5000)
     parser.add_argument("--encoder-warmup", type=float, default=0.0,
@@ -91,6 +156,10 @@ def main():
                         help="TrainingConfig.rollout_steps: 1 (default) the one-step loss, k > 1 the model fed "
                              "its own predictions for k steps")
     args = parser.parse_args()
+    if args.compare:
+        return compare(args.compare, args.plot)
+    if args.run is None or args.out is None:
+        parser.error("--run and --out are required (or --compare)")
     torch.set_num_threads(1)
     truth = json.loads((args.run / "truth.json").read_text())
     settings = truth["settings"]
@@ -121,10 +190,9 @@ def main():
             print(f"seed {seed}, {way}: OPE error {results[way]['error'][-1]:.3f}", flush=True)
     (args.out / "falls.json").write_text(json.dumps({"targets": names, "true_lengths": true_len,
                                                      "results": results, "causes": causes,
-                                                     "training": training}, indent=1))
-
-    def cell(xs, fmt=".3f"):
-        return f"{np.mean(xs):{fmt}} ± {np.std(xs):{fmt}}"
+                                                     "training": training, "updates": args.updates,
+                                                     "encoder_warmup": args.encoder_warmup,
+                                                     "rollout_steps": args.rollout_steps}, indent=1))
 
     print(f"\n{len(args.seeds)} seeds, {args.updates} updates each, rollout_steps={args.rollout_steps}, "
           f"training {cell([r['train_cpu_s'] for r in training], '.0f')} CPU-s per model, best holdout "
