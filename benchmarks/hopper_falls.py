@@ -7,15 +7,16 @@ values are reused). For each seed a PCM with a learned termination head
 (``WorldModelConfig(learned_termination=True)``, the benchmark's CPU sizes, today's training
 defaults but no encoder warm-up unless ``--encoder-warmup``, the one-step loss unless
 ``--rollout-steps`` asks for the multi-step one, ``--updates`` updates, no early stopping) is
-trained and saved under ``--out`` (a saved one trained with the same settings is reused). Each model then estimates every target four ways: termination by the task's rule
-or by the learned head, with mean or sampled predictions. The script prints, per way, the
+trained and saved under ``--out`` (a saved one trained with the same settings is reused), with
+its training CPU-s and best holdout score. Each model then estimates every target four ways:
+termination by the task's rule or by the learned head, with mean or sampled predictions. The script prints, per way, the
 normalised absolute OPE error and Spearman over seeds, then each target's imagined episode length
 against the real one, and, for the rule with mean predictions, which of the rule's conditions
 ended the imagined episodes (height ``obs[0] <= 0.7``, angle ``|obs[1]| >= 0.2``, a state entry
 ``|obs[1:]| >= 100``; an episode can break several at once). The true values only score; nothing
 is chosen on them.
 
-    PYTHONPATH=. python benchmarks/hopper_falls.py --compare /tmp/falls/r1 /tmp/falls/r3 --plot falls.png
+    PYTHONPATH=. python benchmarks/hopper_falls.py --compare /tmp/falls/one-step /tmp/falls/multistep3 --plot falls.png
 
 compares finished ``--out`` folders (one training setting each, named by the folder): training
 CPU-s, best holdout, the rule-and-mean estimates' error and their imagined episode lengths, as a
