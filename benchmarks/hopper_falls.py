@@ -9,10 +9,10 @@ defaults but no encoder warm-up unless ``--encoder-warmup``, the one-step loss u
 ``--rollout-steps`` asks for the multi-step one, ``--updates`` updates, no early stopping) is
 trained and saved under ``--out`` (a saved one trained with the same settings is reused), with
 its training CPU-s and best holdout score. Each model then estimates every target four ways:
-termination by the task's rule or by the learned head, with mean or sampled predictions. The script prints, per way, the
-normalised absolute OPE error and Spearman over seeds, then each target's imagined episode length
-against the real one, and, for the rule with mean predictions, which of the rule's conditions
-ended the imagined episodes (height ``obs[0] <= 0.7``, angle ``|obs[1]| >= 0.2``, a state entry
+termination by the task's rule or by the learned head, with mean or sampled predictions. The
+script prints, per way, the normalised absolute OPE error and Spearman over seeds, then each
+target's imagined episode length against the real one, and, for the rule with mean predictions,
+which of the rule's conditions ended the imagined episodes (height ``obs[0] <= 0.7``, angle ``|obs[1]| >= 0.2``, a state entry
 ``|obs[1:]| >= 100``; an episode can break several at once). The true values only score; nothing
 is chosen on them.
 
