@@ -254,6 +254,49 @@ def test_step_member_sampling_mixes_members_and_keeps_every_encoder_on_the_traje
         WorldModelDynamics(env)
 
 
+@pytest.mark.parametrize("policy_conditioned", [True, False])
+def test_mean_member_sampling_steps_with_the_members_mean_and_replay_scores_it(policy_conditioned):
+    model = ensemble(policy_conditioned, learned_termination=True)
+    env = PCMEnv(model, torch.randn(4, OBS) * 0.3, termination="model", max_steps=6, member_sampling="mean")
+    start = env.reset(batch_size=5)
+    actions = torch.rand(5, 6, ACT) * 2 - 1
+    traj = env.lean_rollout(actions=actions, tensordict=start, keep_hidden=True, break_when_all_done=False)
+    # replay with each member alone: the row's next observation, reward and termination are the
+    # members' mean prediction from the row's (s, a); every member's encoder follows the row
+    singles = [model.select_members([k]) for k in range(K)]
+    states = [s.initial_state((5,)) for s in singles]
+    low, high = env.step_module.observation_bounds()
+    alive = torch.ones(5, dtype=torch.bool)
+    for t in range(6):
+        obs, act = traj["observation"][:, t], traj["action"][:, t]
+        preds = [s.predict_step(obs, act, st) for s, st in zip(singles, states)]
+        mean_obs = torch.stack([p[0] for p in preds]).mean(0).clamp(low, high)
+        mean_reward = torch.stack([p[1] for p in preds]).mean(0)
+        terminated = torch.stack([p[3] for p in preds]).mean(0) > 0.5
+        running = alive.unsqueeze(-1)
+        torch.testing.assert_close(torch.where(running, traj["next", "observation"][:, t], mean_obs), mean_obs,
+                                   rtol=0, atol=ATOL)
+        torch.testing.assert_close(torch.where(running, traj["next", "reward"][:, t], mean_reward), mean_reward,
+                                   rtol=0, atol=ATOL)
+        assert bool((traj["next", "terminated"][:, t] == terminated)[running].all())
+        if policy_conditioned:
+            for k in range(K):
+                torch.testing.assert_close(traj["pcm", "hidden"][alive, t, k], states[k]["hidden"][alive],
+                                           rtol=0, atol=ATOL)
+        alive = alive & ~terminated.squeeze(-1)
+        states = [s.advance(st, obs, act) for s, st in zip(singles, states)]
+    # the validation replay uses the same step: one replay per episode, scored like a single model's
+    from torchrl_pcm.training.validation import replay_errors
+
+    episodes = chunk(4, T=6, seed=3).set(("pcm", "valid_next"), torch.ones(4, 6, dtype=torch.bool))
+    per_member = replay_errors(model, episodes)
+    pooled = replay_errors(model, episodes, member_sampling="mean")
+    assert per_member["replay_mse"].shape == (K,) and pooled["replay_mse"].shape == (1,)
+    assert per_member["ensemble_return_error"].shape == pooled["ensemble_return_error"].shape == (1,)
+    torch.testing.assert_close(pooled["ensemble_return_error"], pooled["replay_return_error"])
+    assert not torch.allclose(pooled["replay_mse"], per_member["replay_mse"].mean(0, keepdim=True))
+
+
 def test_cem_controller_plans_with_an_ensemble_and_tracks_every_member_on_the_real_history():
     from torchrl_pcm.planning import CEMController
 

@@ -83,8 +83,9 @@ class PCMEnv(ModelBasedEnvBase):
         seed: seeds the generators of initial-state sampling and of prediction noise.
         obs_margin: the clamp margin, as a fraction of the dataset's observation range.
         member_sampling: ensembles: ``"trajectory"`` (default: a row follows one member, chosen at
-            reset, for its whole length) or ``"step"`` (a random member each step; every member's
-            encoder state is carried, ``("pcm", "hidden")`` ``[K, layers, H]``).
+            reset, for its whole length), ``"step"`` (a random member's prediction each step) or
+            ``"mean"`` (the members' mean prediction each step). The last two carry every
+            member's encoder state, ``("pcm", "hidden")`` ``[K, layers, H]``.
         device: defaults to the model's device.
         batch_size: keep the default ``()`` (any batch, planners); a fixed ``[N]`` is only needed
             for TorchRL transforms that build tensors from specs without expanding them to the
@@ -184,8 +185,8 @@ class PCMEnv(ModelBasedEnvBase):
         encoder = {}
         if m.policy_conditioned:
             c = m.config
-            # "step" member sampling carries every member's encoder state
-            every = (m.ensemble_size,) if self.step_module.member_sampling == "step" else ()
+            # "step" and "mean" member sampling carry every member's encoder state
+            every = (m.ensemble_size,) if self.step_module.every_member else ()
             encoder = {"hidden": Unbounded((*every, c.encoder_layers, c.encoder_hidden_size), device=dev),
                        "embedding": Unbounded((*every, c.embedding_size), device=dev)}
         if self.step_module.tracks_member:  # which member a row follows: chosen at reset, then constant

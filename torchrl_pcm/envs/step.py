@@ -35,7 +35,7 @@ from torchrl_pcm.world_model import PolicyConditionedWorldModel
 __all__ = ["ImaginedStep", "MEMBER_SAMPLING", "TERMINATION_MODES"]
 
 TERMINATION_MODES = ("auto", "rule", "model", "none")
-MEMBER_SAMPLING = ("trajectory", "step")
+MEMBER_SAMPLING = ("trajectory", "step", "mean")
 
 
 class ImaginedStep(TensorDictModuleBase):
@@ -50,9 +50,11 @@ class ImaginedStep(TensorDictModuleBase):
     TorchRL's ``ModelBasedEnvBase._step`` expects: ``observation``, ``reward``, ``terminated``,
     ``truncated``, ``done``, ``step_count``, ``is_init`` (``False``) and ``pcm`` (``hidden``,
     ``embedding``, ``nonfinite``). With an ensemble model each row follows the member in its
-    ``("pcm", "member")`` entry for its whole length (set at reset), or, with
-    ``member_sampling="step"``, a random member each step: then every member predicts every row
-    and every member's encoder follows the row (state ``[*B, K, ...]``; K times the compute).
+    ``("pcm", "member")`` entry for its whole length (set at reset); with
+    ``member_sampling="step"`` it takes a random member's prediction each step, with ``"mean"``
+    the members' mean (next observation, reward and termination probability: the ensemble's
+    expectation, as PETS's "expectation" propagation). Then every member predicts every row and
+    every member's encoder follows the row (state ``[*B, K, ...]``; K times the compute).
 
     Args:
         model: a PCM or PAM world model.
@@ -66,7 +68,8 @@ class ImaginedStep(TensorDictModuleBase):
         sample: draw predictions (and learned terminations) instead of using the mean.
         obs_margin: the clamp margin, a fraction of the data's observation range.
         generator: the ``torch.Generator`` of the sampling noise (and of ``"step"`` member draws).
-        member_sampling: ensembles: ``"trajectory"`` (a row keeps its member) or ``"step"``.
+        member_sampling: ensembles: ``"trajectory"`` (a row keeps its member), ``"step"`` or
+            ``"mean"``.
 
     Examples:
         >>> from torchrl_pcm.world_model import WorldModelConfig
@@ -121,6 +124,12 @@ class ImaginedStep(TensorDictModuleBase):
     def tracks_member(self) -> bool:
         """Whether rows carry ``("pcm", "member")``: ensembles whose rows keep their member."""
         return self.model.ensemble_size > 1 and self.member_sampling == "trajectory"
+
+    @property
+    def every_member(self) -> bool:
+        """Whether every member predicts every row (``"step"``, ``"mean"``): the rows then carry
+        every member's encoder state, ``[*B, K, ...]``."""
+        return self.member_sampling in ("step", "mean")
 
     def _resolve_termination(self, termination):
         if callable(termination):
@@ -231,8 +240,8 @@ class ImaginedStep(TensorDictModuleBase):
         """
         m = self.model
         action = torch.clamp(action, m.action_low, m.action_high)
-        if self.member_sampling == "step":
-            next_obs, reward, next_state, term_prob = self._random_member_step(obs, action, state)
+        if self.every_member:
+            next_obs, reward, next_state, term_prob = self._every_member_step(obs, action, state)
         else:
             next_obs, reward, next_state, term_prob = m.predict_step(
                 obs, action, state, sample=self.sample, generator=self.generator,
@@ -260,9 +269,10 @@ class ImaginedStep(TensorDictModuleBase):
                "nonfinite": ~finite}
         return action, nxt, next_state
 
-    def _random_member_step(self, obs, action, state):
+    def _every_member_step(self, obs, action, state):
         """Every member predicts every row (one batched call, members first); each row keeps a
-        random member's prediction, and every member's encoder consumes the row's ``(s, a)``."""
+        random member's prediction (``"step"``) or their mean (``"mean"``), and every member's
+        encoder consumes the row's ``(s, a)``."""
         m, K = self.model, self.model.ensemble_size
         batch, d = obs.shape[:-1], obs.ndim - 1
 
@@ -272,10 +282,14 @@ class ImaginedStep(TensorDictModuleBase):
         states = None if state is None else state.apply(lambda t: t.movedim(d, 0), batch_size=[K, *batch])
         nxt, reward, new_states, term = m.predict_step(every(obs), every(action), states, sample=self.sample,
                                                        generator=self.generator)
-        pick = torch.randint(K, (1, *batch, 1), generator=self.generator, device=obs.device)
+        if self.member_sampling == "mean":
+            def chosen(x):
+                return x.mean(0)
+        else:
+            pick = torch.randint(K, (1, *batch, 1), generator=self.generator, device=obs.device)
 
-        def chosen(x):
-            return x.gather(0, pick.expand(1, *x.shape[1:]))[0]
+            def chosen(x):
+                return x.gather(0, pick.expand(1, *x.shape[1:]))[0]
 
         next_state = None if new_states is None else new_states.apply(lambda t: t.movedim(0, d), batch_size=batch)
         return chosen(nxt), chosen(reward), next_state, None if term is None else chosen(term)
@@ -294,7 +308,7 @@ class ImaginedStep(TensorDictModuleBase):
         false = torch.zeros((*batch, 1), dtype=torch.bool, device=dev)
         pcm = TensorDict({"nonfinite": false.clone()}, batch_size=batch, device=dev)
         K = self.model.ensemble_size
-        if self.member_sampling == "step":  # every member's encoder state, members after the batch
+        if self.every_member:  # every member's encoder state, members after the batch
             if self.model.policy_conditioned:
                 pcm.update(self.model.initial_state((K, *batch)).apply(
                     lambda t: t.movedim(0, len(batch)), batch_size=batch) if state is None

@@ -171,7 +171,8 @@ def evaluate(
         confidence: level of the rollout, epistemic and total intervals.
         member_sampling: ensembles, passed to ``PCMEnv`` when a model is given: ``"step"``
             draws a random member each step (every rollout mixes members, so there are no
-            member values and the rollout interval then includes the members' disagreement).
+            member values and the rollout interval then includes the members' disagreement);
+            ``"mean"`` steps with the members' mean prediction (no member values either).
         horizon: deprecated name of ``max_steps``.
 
     Returns:
