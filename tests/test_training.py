@@ -394,6 +394,7 @@ def test_replay_errors_match_a_hand_rolled_replay_and_can_drive_model_selection(
     episodes = data.episodes([0, 1, 2])
     got = replay_errors(model, episodes, gamma=0.9)
     low, high = ImaginedStep(model).observation_bounds()
+    imagined = []
     for k in range(2):  # one member alone, step by step: predict, clamp, compare
         member = model.select_members([k]).eval()
         sq, n, real, imag = 0.0, 0, [], []
@@ -419,6 +420,10 @@ def test_replay_errors_match_a_hand_rolled_replay_and_can_drive_model_selection(
         expected = sum(abs(a - b) for a, b in zip(imag, real)) / 3 / scale
         assert float(got["replay_return_error"][k]) == pytest.approx(expected, rel=1e-4)
         assert float(got["replay_mse"][k]) == pytest.approx(sq / n, rel=1e-4)
+        imagined.append(imag)
+    ensemble_mean = [(a + b) / 2 for a, b in zip(*imagined)]  # the ensemble's estimate per episode
+    expected = sum(abs(a - b) for a, b in zip(ensemble_mean, real)) / 3 / scale
+    assert float(got["ensemble_return_error"]) == pytest.approx(expected, rel=1e-4)
     config = TrainingConfig(max_updates=6, eval_every=3, batch_episodes=2, chunk_len=10, logger=None, encoder_warmup=0,
                             progress=False, selection_metric="replay_return_error")
     trainer = WorldModelTrainer(build_model(data, hidden_size=16, encoder_hidden_size=8, embedding_size=4,

@@ -18,7 +18,8 @@ __all__ = ["replay_errors"]
 
 
 @torch.no_grad()
-def replay_errors(model, episodes: TensorDictBase, gamma: float = DEFAULT_GAMMA) -> dict[str, torch.Tensor]:
+def replay_errors(model, episodes: TensorDictBase, gamma: float = DEFAULT_GAMMA,
+                  member_sampling: str = "trajectory") -> dict[str, torch.Tensor]:
     """Replay held-out episodes' actions in every member; errors per member, float64 ``[K]``.
 
     Args:
@@ -26,12 +27,17 @@ def replay_errors(model, episodes: TensorDictBase, gamma: float = DEFAULT_GAMMA)
         episodes: padded episodes ``[E, T]`` as :meth:`TrajectoryDataset.episodes
             <torchrl_pcm.data.TrajectoryDataset.episodes>` returns them.
         gamma: discount of the compared returns.
+        member_sampling: ensembles: how the members step (as in
+            :class:`~torchrl_pcm.envs.PCMEnv`); ``"step"`` and ``"mean"`` replay each episode
+            once, so their errors have one entry.
 
     Returns:
         ``"replay_return_error"``: mean over episodes of ``|imagined return - real return|`` divided by
         the range of the real returns (the normalisation of OPE's absolute error; the mean
         ``|real return|`` when all are equal); ``"replay_mse"``: the squared error of the
-        normalised imagined observations against the real ones, averaged over real steps.
+        normalised imagined observations against the real ones, averaged over real steps;
+        ``"ensemble_return_error"`` (one entry): the same return error for the mean of the
+        replays' returns per episode, i.e. the error an ensemble's value estimate makes.
         Rollouts run at most the episode's real length and end where OPE's would: at the
         task's termination rule (``model.env_id``; none if unknown), so a model whose imagined
         hopper falls too early is charged for the lost rewards; a finished row keeps its last
@@ -52,12 +58,13 @@ def replay_errors(model, episodes: TensorDictBase, gamma: float = DEFAULT_GAMMA)
     from torchrl_pcm.envs.pcm_env import PCMEnv
 
     was_training = model.training
-    K = model.ensemble_size
     E, T = episodes.shape
     dev = model.action_low.device
     episodes = episodes.to(dev)
     mask = episodes.get(MASK)
-    env = PCMEnv(model, max_steps=None)  # OPE's termination; puts the model in eval mode
+    # OPE's termination; puts the model in eval mode
+    env = PCMEnv(model, max_steps=None, member_sampling=member_sampling)
+    K = model.ensemble_size if env.step_module.tracks_member else 1
     try:
         start = TensorDict({"observation": episodes.get("observation")[:, 0].repeat(K, 1)}, [K * E], device=dev)
         if env.step_module.tracks_member:
@@ -72,8 +79,10 @@ def replay_errors(model, episodes: TensorDictBase, gamma: float = DEFAULT_GAMMA)
                                  traj.get(("next", "done")).squeeze(-1))[0]
     scale = float(real_return.max() - real_return.min()) or float(real_return.abs().mean()) or 1.0
     return_error = ((imagined.reshape(K, E) - real_return).abs() / scale).mean(-1)
+    ensemble_error = ((imagined.reshape(K, E).mean(0) - real_return).abs() / scale).mean(-1, keepdim=True)
     valid = (steps & episodes.get(VALID_NEXT).repeat(K, 1)).double()
     sq = (model.normalize_obs(traj.get(("next", "observation")))
           - model.normalize_obs(episodes.get(("next", "observation")).repeat(K, 1, 1))).pow(2).mean(-1)
     replay_mse = (sq.double() * valid).reshape(K, -1).sum(-1) / valid.reshape(K, -1).sum(-1).clamp_min(1.0)
-    return {"replay_return_error": return_error.double().cpu(), "replay_mse": replay_mse.cpu()}
+    return {"replay_return_error": return_error.double().cpu(), "replay_mse": replay_mse.cpu(),
+            "ensemble_return_error": ensemble_error.double().cpu()}
