@@ -203,3 +203,15 @@ def test_an_ensemble_trained_from_the_cli_reports_epistemic_intervals(dataset_di
     assert main(["select", "--model", str(model), "--policy", "builtin:hopper_ars_040", "--policy", "zero",
                  "--num-rollouts", "3", "--max-steps", "20", "--rank-by", "lcb", "--quiet"]) == 0
     assert "disagreement" in capsys.readouterr().out
+    # the members' mean prediction each step: one rollout per start, the value evaluate() gives
+    out = tmp_path / "ope-mean.json"
+    assert main(["evaluate", "--model", str(model), "--policy", "zero", "--num-rollouts", "3", "--max-steps", "20",
+                 "--member-sampling", "mean", "--json", str(out), "--quiet"]) == 0
+    entry = json.loads(out.read_text())["zero"]
+    assert len(entry["returns"]) == 3 and entry["member_values"] is None
+    from torchrl_pcm.evaluation import evaluate
+    from torchrl_pcm.policies.spec import make_policy
+
+    expected = evaluate(PolicyConditionedWorldModel.load(model), dict([make_policy("zero", "Hopper-v5")]),
+                        num_rollouts=3, max_steps=20, member_sampling="mean", progress=False)["zero"]
+    assert entry["value"] == pytest.approx(expected.value, rel=1e-5)

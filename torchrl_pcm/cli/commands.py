@@ -277,7 +277,7 @@ def _evaluate_on_ray(args, model, env_id) -> dict:
 
 def _ope_kwargs(args, model, env_id) -> dict:
     kwargs = dict(num_rollouts=args.num_rollouts, max_steps=args.max_steps, gamma=args.gamma, seed=args.seed,
-                  progress=not args.quiet, env_id=env_id, sample=args.sample)
+                  progress=not args.quiet, env_id=env_id, sample=args.sample, member_sampling=args.member_sampling)
     if args.data:
         from torchrl_pcm.data import TrajectoryDataset
 

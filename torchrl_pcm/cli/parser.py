@@ -258,6 +258,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "(independent, default), or keeps its share of the single-process batch (shard: "
                         "the single-process result up to float rounding)")
     def add_ope(p):
+        from torchrl_pcm.envs.step import MEMBER_SAMPLING
+
         p.add_argument("--model", required=True, help="a model file from `train`")
         _add_policy_args(p, "a target policy (repeatable; syntax below)")
         p.add_argument("--env", default=None, help="gymnasium id (default: the one the model was trained on)")
@@ -266,6 +268,10 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--gamma", type=_discount, default=DEFAULT_GAMMA, help="discount")
         p.add_argument("--seed", type=int, default=0, help="seed of start states and stochastic policies")
         p.add_argument("--sample", action="store_true", help="sample model predictions instead of the mean")
+        p.add_argument("--member-sampling", choices=MEMBER_SAMPLING, default="trajectory",
+                       help="ensemble models: each rollout follows one member (trajectory, default: "
+                            "member values and model-error intervals), a random member each step (step), "
+                            "or the members' mean prediction each step (mean)")
         p.add_argument("--data", default=None,
                        help="dataset whose episode starts seed the rollouts (default: the model's own)")
         p.add_argument("--real-starts", action="store_true",
