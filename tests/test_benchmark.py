@@ -10,7 +10,9 @@ import math
 import pytest
 
 from torchrl_pcm import benchmark, benchmark_store, cli
-from torchrl_pcm.benchmark import PRESETS, BenchmarkConfig, preset, resolve_spec, run_benchmark
+from torchrl_pcm.benchmark import PRESETS, BenchmarkConfig, make_policies, preset, resolve_spec, run_benchmark
+from torchrl_pcm.data import TrajectoryDataset
+from torchrl_pcm.evaluation import evaluate
 from torchrl_pcm.training import TrainingConfig
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
@@ -38,6 +40,8 @@ def test_config_validation():
         BenchmarkConfig(behaviour=("random",), targets=("a", "b", "c"), action_stride=0)
     with pytest.raises(ValueError, match="lr_schedule"):
         BenchmarkConfig(behaviour=("random",), targets=("a", "b", "c"), lr_schedule="linear")
+    with pytest.raises(ValueError, match="member_sampling must be one of"):
+        BenchmarkConfig(behaviour=("random",), targets=("a", "b", "c"), member_sampling="median")
     with pytest.raises(KeyError, match="unknown preset 'nope'"):
         preset("nope")
 
@@ -202,3 +206,15 @@ def test_tiny_ensemble_run_reports_coverage_against_the_true_values(tmp_path):
     assert (tmp_path / "run" / "intervals.png").is_file()
     assert "total interval" in (tmp_path / "run" / "table.md").read_text()
     assert PolicyConditionedWorldModel.load(tmp_path / "run" / "seed0" / "pcm.pt").ensemble_size == 3
+    # the members' mean prediction each step: one rollout per start, the estimate evaluate() gives
+    mean_run = tmp_path / "mean"
+    res = run_benchmark(dataclasses.replace(c, member_sampling="mean", seeds=(0,), methods=("PAM",),
+                                            out_dir=str(mean_run), reuse_dir=str(tmp_path / "run")))
+    details = res["estimate_details"]["PAM"][0]
+    assert all(d["member_values"] is None and len(d["returns"]) == 2 for d in details.values())
+    dataset = TrajectoryDataset.load(tmp_path / "run" / "data")
+    expected = evaluate(PolicyConditionedWorldModel.load(mean_run / "seed0" / "pam.pt"),
+                        make_policies(c.targets, c.env_id), num_rollouts=2, max_steps=c.eval_steps,
+                        gamma=c.gamma, initial_observations=dataset, env_id=c.env_id,
+                        member_sampling="mean", progress=False)
+    assert [d["value"] for d in details.values()] == pytest.approx([e.value for e in expected.values()], rel=1e-5)

@@ -40,6 +40,7 @@ from torchrl_pcm.benchmark_presets import resolve_spec as resolve_spec
 from torchrl_pcm.benchmark_store import load_or_collect, load_or_measure_truth
 from torchrl_pcm.data import TrajectoryDataset
 from torchrl_pcm.data.replay_run import is_replay_spec, parse_replay_spec
+from torchrl_pcm.envs.step import MEMBER_SAMPLING
 from torchrl_pcm.evaluation.results import ValueEstimate
 from torchrl_pcm.evaluation.returns import discounted_return
 from torchrl_pcm.keys import DEFAULT_GAMMA
@@ -83,6 +84,8 @@ class BenchmarkConfig:
             on its own bootstrap resample of episodes with ``bootstrap``); the report then adds
             each method's interval coverage, the members' own errors and how their errors
             correlate.
+        member_sampling: how an ensemble steps in OPE (``evaluate(member_sampling=)``):
+            ``"trajectory"`` (member values and intervals), ``"step"`` or ``"mean"``.
         confidence: level of the reported intervals (coverage is measured at this level).
         selection_metric: the holdout score that picks each model's kept weights (see
             :class:`~torchrl_pcm.training.TrainingConfig`).
@@ -126,6 +129,7 @@ class BenchmarkConfig:
     model: dict = dataclasses.field(default_factory=lambda: dict(CPU_MODEL))
     ensemble_size: int = 1
     bootstrap: bool = False
+    member_sampling: str = "trajectory"
     confidence: float = 0.9
     selection_metric: str = "dynamics_mse"
     batch_composition: str = TrainingConfig.batch_composition
@@ -156,6 +160,8 @@ class BenchmarkConfig:
             raise ValueError(f"need at least 3 target policies for rank metrics, got {len(self.targets)}")
         if not self.seeds:
             raise ValueError("seeds must list at least one seed")
+        if self.member_sampling not in MEMBER_SAMPLING:
+            raise ValueError(f"member_sampling must be one of {MEMBER_SAMPLING}, got {self.member_sampling!r}")
         self.behaviour, self.targets = tuple(self.behaviour), tuple(self.targets)
         if any(is_replay_spec(s) for s in self.behaviour):
             if len(self.behaviour) != 1:
@@ -234,7 +240,7 @@ def _estimate(c: BenchmarkConfig, model, targets: dict, seed: int, dataset) -> d
 
     return evaluate(model, targets, num_rollouts=c.num_rollouts, max_steps=c.eval_steps, gamma=c.gamma,
                     seed=seed, initial_observations=dataset, env_id=c.env_id, progress=c.progress,
-                    confidence=c.confidence)
+                    confidence=c.confidence, member_sampling=c.member_sampling)
 
 
 def _fqe(c: BenchmarkConfig, dataset, targets: dict, seed: int) -> dict[str, ValueEstimate]:

@@ -146,6 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="steps per imagined rollout and per true-value episode (default 1000)")
 
     from torchrl_pcm.benchmark import METHODS, PRESETS
+    from torchrl_pcm.envs.step import MEMBER_SAMPLING
 
     p = add("benchmark", cmd_benchmark,
             "OPE accuracy on held-out target policies: PCM vs PAM vs FQE, metrics over seeds; "
@@ -176,6 +177,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="PCM and PAM as ensembles of this many members (adds interval coverage to the report)")
     p.add_argument("--bootstrap", action="store_true", default=None,
                    help="ensembles: each member trains on its own bootstrap resample of episodes")
+    p.add_argument("--member-sampling", choices=MEMBER_SAMPLING, default=None,
+                   help="ensembles in OPE: one member per rollout (trajectory, default), a random member "
+                        "each step (step) or the members' mean prediction (mean)")
     p.add_argument("--selection-metric", choices=SELECTION_METRICS, default=None,
                    help="holdout score that picks each model's kept weights (default dynamics_mse)")
     _add_batch_args(p)
