@@ -10,7 +10,14 @@ import math
 import pytest
 
 from torchrl_pcm import benchmark, benchmark_store, cli
-from torchrl_pcm.benchmark import PRESETS, BenchmarkConfig, make_policies, preset, resolve_spec, run_benchmark
+from torchrl_pcm.benchmark import (
+    PRESETS,
+    BenchmarkConfig,
+    make_policies,
+    preset,
+    resolve_spec,
+    run_benchmark,
+)
 from torchrl_pcm.data import TrajectoryDataset
 from torchrl_pcm.evaluation import evaluate
 from torchrl_pcm.training import TrainingConfig

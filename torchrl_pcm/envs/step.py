@@ -282,14 +282,11 @@ class ImaginedStep(TensorDictModuleBase):
         states = None if state is None else state.apply(lambda t: t.movedim(d, 0), batch_size=[K, *batch])
         nxt, reward, new_states, term = m.predict_step(every(obs), every(action), states, sample=self.sample,
                                                        generator=self.generator)
-        if self.member_sampling == "mean":
-            def chosen(x):
-                return x.mean(0)
-        else:
-            pick = torch.randint(K, (1, *batch, 1), generator=self.generator, device=obs.device)
+        pick = (None if self.member_sampling == "mean"
+                else torch.randint(K, (1, *batch, 1), generator=self.generator, device=obs.device))
 
-            def chosen(x):
-                return x.gather(0, pick.expand(1, *x.shape[1:]))[0]
+        def chosen(x):
+            return x.mean(0) if pick is None else x.gather(0, pick.expand(1, *x.shape[1:]))[0]
 
         next_state = None if new_states is None else new_states.apply(lambda t: t.movedim(0, d), batch_size=batch)
         return chosen(nxt), chosen(reward), next_state, None if term is None else chosen(term)
