@@ -1,0 +1,196 @@
+"""How should an ensemble step in imagination: one member per rollout, a random member per step, or
+the members' mean?
+
+    PYTHONPATH=. python benchmarks/ensemble_propagation.py /tmp/ens/hopper-pcm /tmp/ens/hopper-pam --data /tmp/cal/hopper/data --plot p.png
+
+Reads finished ensemble runs (``torchrl-pcm benchmark ... --ensemble-size K --out DIR``) and
+rolls every saved ensemble out once per ``member_sampling`` of :class:`~torchrl_pcm.envs.PCMEnv`:
+``trajectory`` (today's default: each rollout follows one member, the estimate is the members'
+mean value), ``step`` (a random member each step) and ``mean`` (the members' mean prediction
+each step, PETS's "expectation"). For each it prints what data alone can see, the open-loop
+replay of the run's own holdout episodes (:func:`~torchrl_pcm.training.validation.replay_errors`:
+the ensemble's return error and the replayed states' error), beside the OPE error on the run's
+targets, their imagined episode lengths against the real ones, and the OPE error of the way each
+seed's holdout replay picks. The true values only score; nothing is chosen on them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from torchrl_pcm.benchmark import behaviour_values, make_policies
+from torchrl_pcm.data import TrajectoryDataset
+from torchrl_pcm.data.replay_run import is_replay_spec
+from torchrl_pcm.evaluation import evaluate
+from torchrl_pcm.metrics import absolute_error, rank_correlation, regret_at_k
+from torchrl_pcm.training import TrainingConfig, WorldModelTrainer
+from torchrl_pcm.training.validation import replay_errors
+from torchrl_pcm.world_model import PolicyConditionedWorldModel
+
+WAYS = ("trajectory", "step", "mean")
+
+
+def cell(xs, fmt=".3f") -> str:
+    return f"{np.mean(xs):{fmt}} ± {np.std(xs, ddof=1) if len(xs) > 1 else 0.0:{fmt}}"
+
+
+def score_run(run: Path, dataset: TrajectoryDataset) -> dict:
+    """``{method: {way: {measure: [per seed]}}}`` of one benchmark run's saved ensembles."""
+    results = json.loads((run / "results.json").read_text())
+    c = results["config"]
+    names = list(results["true_values"])
+    truth = [results["true_values"][n]["value"] for n in names]
+    true_len = [results["true_values"][n]["mean_length"] for n in names]
+    out = {"targets": names, "true_lengths": true_len}
+    behaviour = make_policies([b for b in c["behaviour"] if not is_replay_spec(b)], c["env_id"], c["policy_dir"])
+    data_values = behaviour_values(dataset, c["gamma"])
+    for kind, by_seed in results["estimate_details"].items():
+        if kind == "FQE":
+            continue
+        training = results["training"][kind]
+        out[kind] = {"train_s": [training[seed]["train_s"] for seed in by_seed],
+                     "updates": training[next(iter(by_seed))]["updates"],
+                     "ways": {way: {"behaviour_error": [], "holdout_return_error": [], "holdout_replay_mse": [],
+                                    "ope_error": [], "spearman": [], "regret@1": [], "lengths": []} for way in WAYS}}
+        rows = out[kind]["ways"]
+        for seed in by_seed:
+            model = PolicyConditionedWorldModel.load(run / f"seed{seed}" / f"{kind.lower()}.pt").eval()
+            if model.ensemble_size < 2:
+                raise SystemExit(f"{run}/seed{seed}/{kind.lower()}.pt is a single model; run the benchmark "
+                                 "with --ensemble-size K (K >= 2)")
+            holdout = WorldModelTrainer(model, dataset, TrainingConfig(seed=int(seed), logger=None,
+                                                                       progress=False)).holdout_data
+            for way in WAYS:
+                replay = replay_errors(model, holdout, gamma=c["gamma"], member_sampling=way)
+                kwargs = dict(num_rollouts=c["num_rollouts"], max_steps=c["eval_max_steps"] or c["max_steps"],
+                              gamma=c["gamma"], seed=int(seed), initial_observations=dataset,
+                              env_id=c["env_id"], member_sampling=way, progress=False)
+                est = evaluate(model, make_policies(names, c["env_id"], c["policy_dir"]), **kwargs)
+                # the behaviour policies in closed loop, scored against their own returns in the data
+                behaving = evaluate(model, behaviour, **kwargs)
+                values = [est[n].value for n in names]
+                r = rows[way]
+                r["behaviour_error"].append(absolute_error([data_values[n] for n in behaviour],
+                                                           [behaving[n].value for n in behaviour]))
+                r["holdout_return_error"].append(float(replay["ensemble_return_error"]))
+                r["holdout_replay_mse"].append(float(replay["replay_mse"].mean()))
+                r["ope_error"].append(absolute_error(truth, values))
+                r["spearman"].append(rank_correlation(truth, values))
+                r["regret@1"].append(regret_at_k(truth, values, 1))
+                r["lengths"].append([est[n].mean_length for n in names])
+                print(f"{run.name} {kind} seed {seed} {way}: holdout return error "
+                      f"{r['holdout_return_error'][-1]:.4f}, OPE error {r['ope_error'][-1]:.3f}", flush=True)
+    return out
+
+
+def methods(scored: dict) -> list[str]:
+    return [k for k in scored if k not in ("targets", "true_lengths")]
+
+
+def report(run: Path, scored: dict) -> None:
+    names, true_len = scored["targets"], np.array(scored["true_lengths"])
+    for kind in methods(scored):
+        rows, train_s = scored[kind]["ways"], scored[kind]["train_s"]
+        print(f"\n{run}, {kind}, {len(train_s)} seeds, {scored[kind]['updates']} updates, training "
+              f"{cell(train_s, '.0f')} s per ensemble\n")
+        print("| member sampling | behaviour policies' abs. error | holdout replay: ensemble return error "
+              "| holdout replay MSE | OPE abs. error | Spearman | regret@1 | mean abs(imagined/real length - 1) |")
+        print("|---|---|---|---|---|---|---|---|")
+        for way, r in rows.items():
+            ratio = [float(np.mean(np.abs(np.array(x) / true_len - 1))) for x in r["lengths"]]
+            print(f"| {way} | {cell(r['behaviour_error'])} | {cell(r['holdout_return_error'], '.4f')} "
+                  f"| {cell(r['holdout_replay_mse'], '.4f')} "
+                  f"| {cell(r['ope_error'])} | {cell(r['spearman'], '.2f')} | {cell(r['regret@1'])} "
+                  f"| {cell(ratio, '.2f')} |")
+        # per seed, the way each data-only score prefers
+        for score in ("behaviour_error", "holdout_return_error"):
+            picked = [min(WAYS, key=lambda w: rows[w][score][i]) for i in range(len(rows["mean"]["ope_error"]))]
+            errors = [rows[w]["ope_error"][i] for i, w in enumerate(picked)]
+            print(f"\npicked by {score} per seed: {', '.join(picked)} -> OPE abs. error {cell(errors)}")
+        print("\n| target | real length | " + " | ".join(WAYS) + " |")
+        print("|---|---|" + "---|" * len(WAYS))
+        for i, name in enumerate(names):
+            means = [np.mean([x[i] for x in rows[w]["lengths"]]) for w in WAYS]
+            print(f"| {name} | {true_len[i]:.0f} | " + " | ".join(f"{x:.0f}" for x in means) + " |")
+
+
+def summary(runs: dict[Path, dict]) -> None:
+    """One row per run and method: every way's behaviour-policy and target errors side by side."""
+    ways = " / ".join(WAYS)
+    print(f"\n| run | method | updates | training s | behaviour policies' error ({ways}) | OPE abs. error ({ways}) "
+          f"| Spearman ({ways}) | way the behaviour error picks per seed: its OPE error |")
+    print("|---|---|---|---|---|---|---|---|")
+    for run, scored in runs.items():
+        for kind in methods(scored):
+            rows = scored[kind]["ways"]
+
+            def each(measure, fmt=".3f", _rows=rows):
+                return " / ".join(cell(_rows[w][measure], fmt) for w in WAYS)
+
+            picked = [min(WAYS, key=lambda w: rows[w]["behaviour_error"][i]) for i in range(len(rows["mean"]["ope_error"]))]
+            print(f"| {run.name} | {kind} | {scored[kind]['updates']} | {cell(scored[kind]['train_s'], '.0f')} "
+                  f"| {each('behaviour_error')} | {each('ope_error')} | {each('spearman', '.2f')} "
+                  f"| {cell([rows[w]['ope_error'][i] for i, w in enumerate(picked)])} |")
+
+
+def plot(runs: dict[Path, dict], path: Path) -> None:
+    """Per run and method, each way's OPE error beside the behaviour policies' error (data alone)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = [(run, kind) for run, scored in runs.items() for kind in methods(scored)]
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.2), sharey=True)
+    x = np.arange(len(groups))
+    width = 0.8 / len(WAYS)
+    for ax, measure, title in ((axes[0], "ope_error", "targets: OPE error (only scores)"),
+                               (axes[1], "behaviour_error", "behaviour policies: error (data alone)")):
+        for j, way in enumerate(WAYS):
+            ys = [runs[run][kind]["ways"][way][measure] for run, kind in groups]
+            pos = x + (j - (len(WAYS) - 1) / 2) * width
+            ax.bar(pos, [np.mean(y) for y in ys], width, color=f"C{j}", label=way, alpha=0.8)
+            for p, y in zip(pos, ys):
+                ax.scatter([p] * len(y), y, color="k", s=8, zorder=3)
+        ax.set_xticks(x, [f"{run.name}\n{kind}, {runs[run][kind]['updates']} upd" for run, kind in groups],
+                      fontsize=8)
+        ax.set(title=title, ylabel="normalised abs. error")
+    axes[0].legend(title="member_sampling", fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    print(f"plot: {path}")
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("runs", type=Path, nargs="+", help="finished ensemble benchmark --out folders")
+    parser.add_argument("--data", type=Path, nargs="+",
+                        help="each run's dataset folder, one for all or one per run (default: RUN/data)")
+    parser.add_argument("--plot", type=Path, help="write the figure here")
+    args = parser.parse_args()
+    data = args.data or [run / "data" for run in args.runs]
+    if len(data) not in (1, len(args.runs)):
+        parser.error(f"--data takes one folder or one per run ({len(args.runs)}), got {len(data)}")
+    torch.set_num_threads(1)
+    runs = {}
+    for run, folder in zip(args.runs, data * len(args.runs) if len(data) == 1 else data):
+        saved = run / "propagation.json"  # a scored run is read back, not rolled out again
+        if saved.is_file():
+            runs[run] = json.loads(saved.read_text())
+        else:
+            runs[run] = score_run(run, TrajectoryDataset.load(folder))
+            saved.write_text(json.dumps(runs[run], indent=1))
+        report(run, runs[run])
+    summary(runs)
+    if args.plot:
+        plot(runs, args.plot)
+
+
+if __name__ == "__main__":
+    main()
