@@ -146,7 +146,7 @@ def plot(runs: dict[Path, dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     groups = [(run, kind) for run, scored in runs.items() for kind in methods(scored)]
-    fig, axes = plt.subplots(1, 2, figsize=(13, 4.2), sharey=True)
+    fig, axes = plt.subplots(1, 2, figsize=(14, 5.2), sharey=True)
     x = np.arange(len(groups))
     width = 0.8 / len(WAYS)
     for ax, measure, title in ((axes[0], "ope_error", "targets: OPE error (only scores)"),
@@ -157,8 +157,8 @@ def plot(runs: dict[Path, dict], path: Path) -> None:
             ax.bar(pos, [np.mean(y) for y in ys], width, color=f"C{j}", label=way, alpha=0.8)
             for p, y in zip(pos, ys):
                 ax.scatter([p] * len(y), y, color="k", s=8, zorder=3)
-        ax.set_xticks(x, [f"{run.name}\n{kind}, {runs[run][kind]['updates']} upd" for run, kind in groups],
-                      fontsize=8)
+        ax.set_xticks(x, [f"{run.name} ({kind}, {runs[run][kind]['updates']} upd)" for run, kind in groups],
+                      fontsize=8, rotation=30, ha="right")
         ax.set(title=title, ylabel="normalised abs. error")
     axes[0].legend(title="member_sampling", fontsize=8)
     fig.tight_layout()
