@@ -40,7 +40,8 @@ def cell(xs, fmt=".3f") -> str:
 
 
 def score_run(run: Path, dataset: TrajectoryDataset) -> dict:
-    """``{method: {way: {measure: [per seed]}}}`` of one benchmark run's saved ensembles."""
+    """One benchmark run's saved ensembles, scored each way: ``{"targets", "true_lengths",
+    method: {"train_s", "updates", "ways": {way: {measure: [per seed]}}}}``."""
     results = json.loads((run / "results.json").read_text())
     c = results["config"]
     names = list(results["true_values"])
