@@ -48,6 +48,8 @@ def score_run(run: Path, dataset: TrajectoryDataset) -> dict:
     truth = [results["true_values"][n]["value"] for n in names]
     true_len = [results["true_values"][n]["mean_length"] for n in names]
     out = {"targets": names, "true_lengths": true_len}
+    # built once: evaluate restarts every policy's own generator, so reuse gives the same rollouts
+    targets = make_policies(names, c["env_id"], c["policy_dir"])
     behaviour = make_policies([b for b in c["behaviour"] if not is_replay_spec(b)], c["env_id"], c["policy_dir"])
     data_values = behaviour_values(dataset, c["gamma"])
     for kind, by_seed in results["estimate_details"].items():
@@ -71,7 +73,7 @@ def score_run(run: Path, dataset: TrajectoryDataset) -> dict:
                 kwargs = dict(num_rollouts=c["num_rollouts"], max_steps=c["eval_max_steps"] or c["max_steps"],
                               gamma=c["gamma"], seed=int(seed), initial_observations=dataset,
                               env_id=c["env_id"], member_sampling=way, progress=False)
-                est = evaluate(model, make_policies(names, c["env_id"], c["policy_dir"]), **kwargs)
+                est = evaluate(model, targets, **kwargs)
                 # the behaviour policies in closed loop, scored against their own returns in the data
                 behaving = evaluate(model, behaviour, **kwargs)
                 values = [est[n].value for n in names]
