@@ -170,6 +170,8 @@ def test_tiny_run_writes_table_json_and_plot(tmp_path):
         s = res["summary"][kind]
         assert set(s["absolute_error"]) >= {"mean", "seed_std", "bootstrap_std", "per_seed"}
         assert len(s["absolute_error"]["per_seed"]) == 2
+        # training cost is kept as process CPU time beside wall time (equal-CPU comparisons)
+        assert all(t["train_cpu_s"] > 0 and t["train_s"] > 0 for t in saved["training"][kind].values())
         assert s["absolute_error"]["mean"] == pytest.approx(
             sum(saved["metrics"][kind][str(k)]["absolute_error"] for k in (0, 1)) / 2)
         for seed in ("0", "1"):

@@ -323,14 +323,17 @@ def run_benchmark(c: BenchmarkConfig, log: Callable[[str], None] | None = None) 
         for kind in ("PCM", "PAM"):
             if kind not in c.methods:
                 continue
-            t = time.perf_counter()
+            t, cpu = time.perf_counter(), time.process_time()
             model, trainer = _train(c, dataset, kind, seed, out)
-            t_train = time.perf_counter() - t
+            # CPU time as well as wall: on a shared machine wall time counts the waits for a core,
+            # so equal-CPU comparisons read train_cpu_s
+            t_train, cpu_train = time.perf_counter() - t, time.process_time() - cpu
             t = time.perf_counter()
             estimates[kind][seed] = _estimate(c, model, targets, seed, dataset)
             t_eval = time.perf_counter() - t
             train_info[kind][seed] = {"updates": trainer.updates, "holdout_mse": trainer.best_score,
-                                      "train_s": t_train, "evaluate_s": t_eval,
+                                      "train_s": t_train, "train_cpu_s": cpu_train,
+                                      "evaluate_s": t_eval,
                                       "nonfinite_rollouts": sum(e.num_nonfinite for e in estimates[kind][seed].values())}
             log(f"seed {seed} {kind}: {trainer.updates} updates in {t_train:.0f} s, holdout MSE "
                 f"{trainer.best_score:.4f}, OPE {t_eval:.0f} s")
