@@ -207,7 +207,8 @@ def test_tiny_ensemble_run_reports_coverage_against_the_true_values(tmp_path):
         per_seed = []
         for seed in (0, 1):
             details = [res["estimate_details"][kind][seed][n] for n in res["true_values"]]
-            assert all(len(d["member_values"]) == 3 and len(d["returns"]) == 3 * 2 for d in details)
+            # the default: the members' mean each step, one rollout per start; members' own for the interval
+            assert all(len(d["member_values"]) == 3 and len(d["returns"]) == 2 for d in details)
             inside = [d["total_low"] <= v <= d["total_high"] for d, v in zip(details, truth)]
             per_seed.append(sum(inside) / len(inside))
         assert cal["coverage_per_seed"] == pytest.approx(per_seed)
@@ -215,15 +216,15 @@ def test_tiny_ensemble_run_reports_coverage_against_the_true_values(tmp_path):
     assert (tmp_path / "run" / "intervals.png").is_file()
     assert "total interval" in (tmp_path / "run" / "table.md").read_text()
     assert PolicyConditionedWorldModel.load(tmp_path / "run" / "seed0" / "pcm.pt").ensemble_size == 3
-    # the members' mean prediction each step: one rollout per start, the estimate evaluate() gives
-    mean_run = tmp_path / "mean"
-    res = run_benchmark(dataclasses.replace(c, member_sampling="mean", seeds=(0,), methods=("PAM",),
-                                            out_dir=str(mean_run), reuse_dir=str(tmp_path / "run")))
+    # one member per rollout: every member rolls out from each start, the estimate evaluate() gives
+    each_run = tmp_path / "trajectory"
+    res = run_benchmark(dataclasses.replace(c, member_sampling="trajectory", seeds=(0,), methods=("PAM",),
+                                            out_dir=str(each_run), reuse_dir=str(tmp_path / "run")))
     details = res["estimate_details"]["PAM"][0]
-    assert all(d["member_values"] is None and len(d["returns"]) == 2 for d in details.values())
+    assert all(len(d["member_values"]) == 3 and len(d["returns"]) == 3 * 2 for d in details.values())
     dataset = TrajectoryDataset.load(tmp_path / "run" / "data")
-    expected = evaluate(PolicyConditionedWorldModel.load(mean_run / "seed0" / "pam.pt"),
+    expected = evaluate(PolicyConditionedWorldModel.load(each_run / "seed0" / "pam.pt"),
                         make_policies(c.targets, c.env_id), num_rollouts=2, max_steps=c.eval_steps,
                         gamma=c.gamma, initial_observations=dataset, env_id=c.env_id,
-                        member_sampling="mean", progress=False)
+                        member_sampling="trajectory", progress=False)
     assert [d["value"] for d in details.values()] == pytest.approx([e.value for e in expected.values()], rel=1e-5)

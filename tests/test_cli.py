@@ -196,22 +196,24 @@ def test_an_ensemble_trained_from_the_cli_reports_epistemic_intervals(dataset_di
     out = tmp_path / "ope.json"
     assert main(["evaluate", "--model", str(model), "--policy", "builtin:hopper_ars_040", "--policy", "zero",
                  "--num-rollouts", "3", "--max-steps", "20", "--json", str(out), "--quiet"]) == 0
+    # the default: the members' mean prediction each step (one rollout per start), its interval
+    # from every member's own rollouts
     for entry in json.loads(out.read_text()).values():
-        assert len(entry["member_values"]) == 2 and len(entry["returns"]) == 2 * 3
-        assert entry["epistemic_low"] <= entry["value"] <= entry["epistemic_high"]
-        assert entry["total_low"] <= entry["epistemic_low"] and entry["disagreement"] >= 0
+        assert len(entry["member_values"]) == 2 and len(entry["returns"]) == 3
+        assert entry["total_low"] < entry["value"] < entry["total_high"] and entry["disagreement"] >= 0
     assert main(["select", "--model", str(model), "--policy", "builtin:hopper_ars_040", "--policy", "zero",
                  "--num-rollouts", "3", "--max-steps", "20", "--rank-by", "lcb", "--quiet"]) == 0
     assert "disagreement" in capsys.readouterr().out
-    # the members' mean prediction each step: one rollout per start, the value evaluate() gives
-    out = tmp_path / "ope-mean.json"
+    # one member per rollout: every member rolls out from each start, the values evaluate() gives
+    out = tmp_path / "ope-each.json"
     assert main(["evaluate", "--model", str(model), "--policy", "zero", "--num-rollouts", "3", "--max-steps", "20",
-                 "--member-sampling", "mean", "--json", str(out), "--quiet"]) == 0
+                 "--member-sampling", "trajectory", "--json", str(out), "--quiet"]) == 0
     entry = json.loads(out.read_text())["zero"]
-    assert len(entry["returns"]) == 3 and entry["member_values"] is None
+    assert len(entry["returns"]) == 2 * 3 and len(entry["member_values"]) == 2
+    assert entry["epistemic_low"] <= entry["value"] <= entry["epistemic_high"]
     from torchrl_pcm.evaluation import evaluate
     from torchrl_pcm.policies.spec import make_policy
 
     expected = evaluate(PolicyConditionedWorldModel.load(model), dict([make_policy("zero", "Hopper-v5")]),
-                        num_rollouts=3, max_steps=20, member_sampling="mean", progress=False)["zero"]
+                        num_rollouts=3, max_steps=20, member_sampling="trajectory", progress=False)["zero"]
     assert entry["value"] == pytest.approx(expected.value, rel=1e-5)

@@ -7,8 +7,12 @@ against an independent implementation.
 
 from __future__ import annotations
 
+import math
+import statistics
+
 import pytest
 import torch
+from scipy import stats as scipy_stats
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
@@ -136,9 +140,11 @@ def test_evaluate_reports_member_values_that_equal_each_member_alone():
     policy = TensorDictModule(torch.nn.Linear(OBS, ACT), ["observation"], ["action"])
     starts = torch.randn(5, OBS) * 0.3
     kwargs = dict(num_rollouts=4, max_steps=15, initial_observations=starts, progress=False, seed=2)
-    est = evaluate(model, {"lin": policy}, **kwargs)["lin"]
+    est = evaluate(model, {"lin": policy}, member_sampling="trajectory", **kwargs)["lin"]
     alone = [evaluate(model.select_members([k]), {"lin": policy}, **kwargs)["lin"].value for k in range(K)]
     assert len(est.returns) == K * 4
+    # the default steps with the members' mean and takes its member values from these rollouts
+    assert evaluate(model, {"lin": policy}, **kwargs)["lin"].member_values == est.member_values
     torch.testing.assert_close(torch.tensor(est.member_values), torch.tensor(alone), rtol=1e-5, atol=1e-4)
     assert est.value == pytest.approx(sum(alone) / K, rel=1e-5, abs=1e-4)
     assert est.epistemic_low < est.value < est.epistemic_high
@@ -247,8 +253,8 @@ def test_step_member_sampling_mixes_members_and_keeps_every_encoder_on_the_traje
                 torch.testing.assert_close(traj["pcm", "hidden"][:, t, k], states[k]["hidden"], rtol=0, atol=ATOL)
         states = [s.advance(st, obs, act) for s, st in zip(singles, states)]
     assert used == set(range(K))  # 48 draws use every member
-    est = evaluate(env, {"lin": TensorDictModule(torch.nn.Linear(OBS, ACT), ["observation"], ["action"])},
-                   num_rollouts=4, max_steps=6, progress=False)["lin"]
+    lin = {"lin": TensorDictModule(torch.nn.Linear(OBS, ACT), ["observation"], ["action"])}
+    est = evaluate(env, lin, num_rollouts=4, max_steps=6, progress=False, member_intervals=False)["lin"]
     assert len(est.returns) == 4 and est.member_values is None
     with pytest.raises(ValueError, match="member_sampling='trajectory'"):
         WorldModelDynamics(env)
@@ -295,6 +301,34 @@ def test_mean_member_sampling_steps_with_the_members_mean_and_replay_scores_it(p
     assert per_member["ensemble_return_error"].shape == pooled["ensemble_return_error"].shape == (1,)
     torch.testing.assert_close(pooled["ensemble_return_error"], pooled["replay_return_error"])
     assert not torch.allclose(pooled["replay_mse"], per_member["replay_mse"].mean(0, keepdim=True))
+
+
+@pytest.mark.parametrize("way", ["step", "mean"])
+def test_mixed_member_estimates_get_the_members_own_spread_as_their_model_error_interval(way):
+    model = ensemble(policy_conditioned=True, learned_termination=True)
+    starts = torch.randn(6, OBS) * 0.3
+    rule = lambda next_obs: next_obs[..., 0] > 0.6  # noqa: E731 - a callable termination
+    env = PCMEnv(model, starts, termination=rule, max_steps=8, member_sampling=way, seed=3)
+    each_env = env.with_member_sampling("trajectory")
+    assert (each_env.step_module.tracks_member, each_env.termination, each_env.max_steps) == (True, "callable", 8)
+    policies = {"lin": TensorDictModule(torch.nn.Linear(OBS, ACT), ["observation"], ["action"]),
+                "zero": TensorDictModule(lambda o: torch.zeros(*o.shape[:-1], ACT), ["observation"], ["action"])}
+    kwargs = dict(num_rollouts=4, max_steps=8, progress=False, confidence=0.9)
+    est = evaluate(env, policies, **kwargs)
+    # two separate calls: the chosen way alone, and every member rolled out on its own
+    point = evaluate(env, policies, member_intervals=False, **kwargs)
+    each = evaluate(PCMEnv(model, starts, termination=rule, max_steps=8, seed=3), policies, **kwargs)
+    for name in policies:
+        e, p, m = est[name], point[name], each[name]
+        assert (e.value, e.returns, e.stderr) == (p.value, p.returns, p.stderr) and len(e.returns) == 4
+        assert e.member_values == m.member_values and len(m.member_values) == K
+        assert (e.epistemic_low, e.epistemic_high) == pytest.approx((m.epistemic_low, m.epistemic_high))
+        # the total interval: the estimate's own value and stderr, widened by the members' spread
+        t = scipy_stats.t.ppf(0.95, K - 1)
+        half = t * math.sqrt(statistics.stdev(m.member_values) ** 2 * (1 + 1 / K) + p.stderr ** 2)
+        assert e.interval() == pytest.approx((p.value - half, p.value + half))
+    with pytest.raises(ValueError, match="member values"):
+        point["lin"].with_member_spread(point["zero"])
 
 
 def test_cem_controller_plans_with_an_ensemble_and_tracks_every_member_on_the_real_history():

@@ -43,7 +43,7 @@ from torchrl_pcm.data.replay_run import is_replay_spec, parse_replay_spec
 from torchrl_pcm.envs.step import MEMBER_SAMPLING
 from torchrl_pcm.evaluation.results import ValueEstimate
 from torchrl_pcm.evaluation.returns import discounted_return
-from torchrl_pcm.keys import DEFAULT_GAMMA
+from torchrl_pcm.keys import DEFAULT_GAMMA, OPE_MEMBER_SAMPLING
 from torchrl_pcm.metrics import calibration, summarize
 from torchrl_pcm.reporting import write_json
 from torchrl_pcm.training.config import TrainingConfig
@@ -85,7 +85,8 @@ class BenchmarkConfig:
             each method's interval coverage, the members' own errors and how their errors
             correlate.
         member_sampling: how an ensemble steps in OPE (``evaluate(member_sampling=)``):
-            ``"trajectory"`` (member values and intervals), ``"step"`` or ``"mean"``.
+            ``"mean"`` (default), ``"step"`` or ``"trajectory"``; the intervals always come from
+            every member's own rollouts.
         confidence: level of the reported intervals (coverage is measured at this level).
         selection_metric: the holdout score that picks each model's kept weights (see
             :class:`~torchrl_pcm.training.TrainingConfig`).
@@ -129,7 +130,7 @@ class BenchmarkConfig:
     model: dict = dataclasses.field(default_factory=lambda: dict(CPU_MODEL))
     ensemble_size: int = 1
     bootstrap: bool = False
-    member_sampling: str = "trajectory"
+    member_sampling: str = OPE_MEMBER_SAMPLING
     confidence: float = 0.9
     selection_metric: str = "dynamics_mse"
     batch_composition: str = TrainingConfig.batch_composition

@@ -29,6 +29,7 @@ import torch
 
 from torchrl_pcm.evaluation.results import ValueEstimate
 from torchrl_pcm.evaluation.selection import SelectionResult, select
+from torchrl_pcm.keys import OPE_MEMBER_SAMPLING
 
 __all__ = ["evaluate_distributed", "select_distributed"]
 
@@ -95,7 +96,7 @@ SHARD_ROWS = 1024
 def _rows_per_policy(model, kwargs: Mapping) -> int:
     """Rows one policy takes in evaluate's batch: every ensemble member rolls out
     ``num_rollouts`` times unless members are drawn per step."""
-    members = model.ensemble_size if kwargs.get("member_sampling", "trajectory") == "trajectory" else 1
+    members = model.ensemble_size if kwargs.get("member_sampling", OPE_MEMBER_SAMPLING) == "trajectory" else 1
     return int(kwargs.get("num_rollouts", 10)) * members
 
 

@@ -43,3 +43,7 @@ PLAN_INIT = ("pcm", "plan_init")
 
 #: the discount used throughout unless the caller gives another (the paper's 0.995)
 DEFAULT_GAMMA = 0.995
+#: how an ensemble's members step in OPE (evaluate, select, the CLI, the benchmark): their mean
+#: prediction, which estimated better than one member per rollout on the zoo benchmarks; the
+#: members' own rollouts still give the interval (docs/benchmarks.md). PCMEnv keeps "trajectory".
+OPE_MEMBER_SAMPLING = "mean"

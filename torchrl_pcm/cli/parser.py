@@ -15,7 +15,7 @@ from torchrl_pcm.cli.commands import (
     cmd_train,
     cmd_true_value,
 )
-from torchrl_pcm.keys import DEFAULT_GAMMA
+from torchrl_pcm.keys import DEFAULT_GAMMA, OPE_MEMBER_SAMPLING
 from torchrl_pcm.policies.spec import POLICY_SPEC_HELP
 
 
@@ -178,8 +178,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bootstrap", action="store_true", default=None,
                    help="ensembles: each member trains on its own bootstrap resample of episodes")
     p.add_argument("--member-sampling", choices=MEMBER_SAMPLING, default=None,
-                   help="ensembles in OPE: one member per rollout (trajectory, default), a random member "
-                        "each step (step) or the members' mean prediction (mean)")
+                   help="ensembles in OPE: the members' mean prediction (mean, default), a random member "
+                        "each step (step) or one member per rollout (trajectory)")
     p.add_argument("--selection-metric", choices=SELECTION_METRICS, default=None,
                    help="holdout score that picks each model's kept weights (default dynamics_mse)")
     _add_batch_args(p)
@@ -272,10 +272,10 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--gamma", type=_discount, default=DEFAULT_GAMMA, help="discount")
         p.add_argument("--seed", type=int, default=0, help="seed of start states and stochastic policies")
         p.add_argument("--sample", action="store_true", help="sample model predictions instead of the mean")
-        p.add_argument("--member-sampling", choices=MEMBER_SAMPLING, default="trajectory",
-                       help="ensemble models: each rollout follows one member (trajectory, default: "
-                            "member values and model-error intervals), a random member each step (step), "
-                            "or the members' mean prediction each step (mean)")
+        p.add_argument("--member-sampling", choices=MEMBER_SAMPLING, default=OPE_MEMBER_SAMPLING,
+                       help="ensemble models: each step takes the members' mean prediction (mean, default) "
+                            "or a random member's (step), or each rollout follows one member (trajectory); "
+                            "the model-error interval always comes from every member's own rollouts")
         p.add_argument("--data", default=None,
                        help="dataset whose episode starts seed the rollouts (default: the model's own)")
         p.add_argument("--real-starts", action="store_true",

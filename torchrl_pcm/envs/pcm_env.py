@@ -170,6 +170,27 @@ class PCMEnv(ModelBasedEnvBase):
     def sample(self) -> bool:
         return self.world_model.sample
 
+    def with_member_sampling(self, member_sampling: str) -> PCMEnv:
+        """The same imagined env (model, starts, termination, clamp, seed) with an ensemble's
+        members stepping another way, e.g. ``"trajectory"`` for the member values of a
+        ``"mean"`` env.
+
+        Examples:
+            >>> from torchrl_pcm.world_model import PolicyConditionedWorldModel, WorldModelConfig
+            >>> model = PolicyConditionedWorldModel(WorldModelConfig(obs_dim=3, act_dim=1, hidden_size=8,
+            ...     encoder_hidden_size=4, embedding_size=2, decoder_hidden_size=8, ensemble_size=2))
+            >>> env = PCMEnv(model, torch.zeros(2, 3), member_sampling="mean", max_steps=5)
+            >>> each = env.with_member_sampling("trajectory")
+            >>> each.step_module.tracks_member, each.max_steps, each.termination == env.termination
+            (True, 5, True)
+        """
+        step = self.step_module
+        return PCMEnv(self.model, self.initial_observations, env_id=self.env_id,
+                      termination=step._rule if step.mode == "callable" else step.mode,
+                      max_steps=step.max_steps, sample=step.sample, seed=self._seed,
+                      obs_margin=step.obs_margin, member_sampling=member_sampling, device=self.device,
+                      batch_size=self.batch_size, run_type_checks=self.run_type_checks)
+
     def _seed_generators(self, seed: int) -> None:
         seed = int(seed)
         self._seed = seed

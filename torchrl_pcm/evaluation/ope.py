@@ -20,7 +20,7 @@ from torchrl_pcm.envs.pcm_env import PCMEnv
 from torchrl_pcm.envs.starts import as_initial_observations
 from torchrl_pcm.evaluation.results import ValueEstimate
 from torchrl_pcm.evaluation.returns import discounted_return
-from torchrl_pcm.keys import DEFAULT_GAMMA, MEMBER, NONFINITE
+from torchrl_pcm.keys import DEFAULT_GAMMA, MEMBER, NONFINITE, OPE_MEMBER_SAMPLING
 from torchrl_pcm.policies.perturbations import reset_policy_rng
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
@@ -126,7 +126,8 @@ def evaluate(
     max_batch_size: int = 16384,
     compact: bool | None = None,
     confidence: float = 0.95,
-    member_sampling: str = "trajectory",
+    member_sampling: str = OPE_MEMBER_SAMPLING,
+    member_intervals: bool = True,
     horizon: int | None = None,
 ) -> dict[str, ValueEstimate]:
     """Estimate each policy's value by imagined rollouts in a world model.
@@ -170,9 +171,15 @@ def evaluate(
             <torchrl_pcm.envs.PCMEnv.lean_rollout>`; default: on unless predictions are sampled).
         confidence: level of the rollout, epistemic and total intervals.
         member_sampling: ensembles, passed to ``PCMEnv`` when a model is given: ``"step"``
-            draws a random member each step (every rollout mixes members, so there are no
-            member values and the rollout interval then includes the members' disagreement);
-            ``"mean"`` steps with the members' mean prediction (no member values either).
+            draws a random member each step, ``"mean"`` steps with the members' mean
+            prediction; their rollouts mix the members. Both usually estimate better
+            than ``"trajectory"``, whose value is the mean of the members' own rollouts (see
+            docs/howto/ope.md).
+        member_intervals: ensembles stepped with ``"step"`` or ``"mean"``: also roll every
+            member out on its own, as ``"trajectory"`` does (twice the OPE work), for the
+            member values and the model-error interval
+            (:meth:`ValueEstimate.with_member_spread`); the estimate stays the chosen way's.
+            ``False`` skips that rollout (no member values). Not for a ``TransformedEnv``.
         horizon: deprecated name of ``max_steps``.
 
     Returns:
@@ -294,4 +301,12 @@ def evaluate(
             num_nonfinite=int(bad.sum()), seed=seed, confidence=confidence,
             members=members.cpu().tolist() if K > 1 else None,
         )
+    if member_intervals and base.step_module.every_member and not transformed:
+        # rollouts that mix the members cannot say how far the members disagree: each member
+        # rolls out on its own too, from the same starts
+        each = evaluate(base.with_member_sampling("trajectory"), policies, num_rollouts, max_steps, gamma, seed,
+                        initial_observations, progress, exploration_type=exploration_type,
+                        batch_policies=batch_policies, max_batch_size=max_batch_size, compact=compact,
+                        confidence=confidence)
+        out = {name: out[name].with_member_spread(each[name]) for name in names}
     return out

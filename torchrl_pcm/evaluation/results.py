@@ -116,7 +116,7 @@ class ValueEstimate:
             ci_low, ci_high = float(ci.low), float(ci.high)
         else:
             ci_low = ci_high = value
-        ensemble = _ensemble_fields(r, members, value, stderr, confidence)
+        ensemble = _ensemble_fields(_member_values(r, members), value, stderr, confidence)
         return cls(
             name=name, value=value, stderr=stderr, ci_low=ci_low, ci_high=ci_high,
             undiscounted=float(np.mean(undiscounted_returns)),
@@ -133,6 +133,30 @@ class ValueEstimate:
             return self.ci_low, self.ci_high
         return self.total_low, self.total_high
 
+    def with_member_spread(self, members: ValueEstimate) -> ValueEstimate:
+        """This estimate with the member fields of ``members``, an ensemble's estimate of the same
+        policy whose rollouts each follow one member (``member_sampling="trajectory"``).
+
+        ``member_values``, ``disagreement`` and the epistemic interval are ``members``'; the
+        total interval is centred on this estimate's own ``value`` and widened by its own
+        ``stderr``. This is how :func:`~torchrl_pcm.evaluate` gives a ``"mean"`` or ``"step"``
+        estimate (whose rollouts mix the members, so they cannot say how far the members
+        disagree) its model-error interval.
+
+        Examples:
+            >>> point = ValueEstimate.from_returns("pi", [2.5, 3.5], [0.0] * 2, [5] * 2, gamma=0.99)
+            >>> spread = ValueEstimate.from_returns("pi", [1.0, 2.0, 3.0, 4.0], [0.0] * 4, [5] * 4,
+            ...                                     gamma=0.99, members=[0, 0, 1, 1])
+            >>> est = point.with_member_spread(spread)
+            >>> est.value, est.member_values, est.total_low < 3.0 < est.total_high
+            (3.0, [1.5, 3.5], True)
+        """
+        if members.member_values is None:
+            raise ValueError(f"members must be an ensemble's estimate with member values (member_sampling="
+                             f"'trajectory'), got one without for {members.name!r}")
+        fields = _ensemble_fields(np.asarray(members.member_values), self.value, self.stderr, self.confidence)
+        return dataclasses.replace(self, **fields)
+
     def to_dict(self) -> dict:
         """A JSON-ready dict with every field plus ``mean_length``."""
         out = dataclasses.asdict(self)
@@ -140,18 +164,21 @@ class ValueEstimate:
         return out
 
 
-def _ensemble_fields(r: np.ndarray, members, value: float, stderr: float, confidence: float) -> dict:
-    """The member/epistemic/total fields of :meth:`ValueEstimate.from_returns` (empty without an ensemble)."""
+def _member_values(r: np.ndarray, members) -> np.ndarray | None:
+    """Each member's mean return (ascending member id), or ``None`` without an ensemble."""
     if members is None:
-        return {}
+        return None
     m = np.asarray(members)
     if m.shape != r.shape or (m.size and not np.issubdtype(m.dtype, np.integer)):
         raise ValueError(f"members must hold one int per rollout ({r.size}), got {m.dtype} of shape {m.shape}")
-    ids = np.unique(m)
-    if ids.size < 2:  # one member: no spread between models to measure
+    return np.array([r[m == i].mean() for i in np.unique(m)])
+
+
+def _ensemble_fields(member_values: np.ndarray | None, value: float, stderr: float, confidence: float) -> dict:
+    """The member/epistemic/total fields of a :class:`ValueEstimate` (empty without an ensemble)."""
+    if member_values is None or member_values.size < 2:  # one member: no spread between models
         return {}
-    k = ids.size
-    member_values = np.array([r[m == i].mean() for i in ids])
+    k = member_values.size
     center, sd = float(member_values.mean()), float(member_values.std(ddof=1))
     t = float(stats.t.ppf((1.0 + confidence) / 2.0, df=k - 1))
     # sqrt(1 + 1/K): a new member's value varies by sd around the ensemble mean, which is itself
