@@ -5,9 +5,10 @@ the members' mean?
 
 Reads finished ensemble runs (``torchrl-pcm benchmark ... --ensemble-size K --out DIR``) and
 rolls every saved ensemble out once per ``member_sampling`` of :class:`~torchrl_pcm.envs.PCMEnv`:
-``trajectory`` (today's default: each rollout follows one member, the estimate is the members'
-mean value), ``step`` (a random member each step) and ``mean`` (the members' mean prediction
-each step, PETS's "expectation"). For each it prints what data alone can see, the open-loop
+``trajectory`` (each rollout follows one member, the estimate is the members' mean value),
+``step`` (a random member each step) and ``mean`` (the members' mean prediction each step,
+PETS's "expectation"; evaluate's default). Every way's interval comes from the trajectory
+way's rollouts, and its coverage of the true values is reported. For each it prints what data alone can see, the open-loop
 replay of the run's own holdout episodes (:func:`~torchrl_pcm.training.validation.replay_errors`:
 the ensemble's return error and the replayed states' error), beside the OPE error on the run's
 targets, their imagined episode lengths against the real ones, and the OPE error of the way each
@@ -27,7 +28,7 @@ from torchrl_pcm.benchmark import behaviour_values, make_policies
 from torchrl_pcm.data import TrajectoryDataset
 from torchrl_pcm.data.replay_run import is_replay_spec
 from torchrl_pcm.evaluation import evaluate
-from torchrl_pcm.metrics import absolute_error, rank_correlation, regret_at_k
+from torchrl_pcm.metrics import absolute_error, calibration, rank_correlation, regret_at_k
 from torchrl_pcm.training import TrainingConfig, WorldModelTrainer
 from torchrl_pcm.training.validation import replay_errors
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
@@ -37,6 +38,38 @@ WAYS = ("trajectory", "step", "mean")
 
 def cell(xs, fmt=".3f") -> str:
     return f"{np.mean(xs):{fmt}} ± {np.std(xs, ddof=1) if len(xs) > 1 else 0.0:{fmt}}"
+
+
+def estimates_per_way(model, policies, **kwargs) -> dict:
+    """``{way: {name: ValueEstimate}}``. Every way's interval comes from the trajectory way's own
+    rollouts (as ``evaluate(member_intervals=True)`` gives it), which are run once."""
+    each = evaluate(model, policies, member_sampling="trajectory", **kwargs)
+    out = {"trajectory": each}
+    for way in WAYS[1:]:
+        est = evaluate(model, policies, member_sampling=way, member_intervals=False, **kwargs)
+        out[way] = {n: e.with_member_spread(each[n]) for n, e in est.items()}
+    return out
+
+
+def add_coverage(run: Path, dataset: TrajectoryDataset, scored: dict) -> None:
+    """Adds each way's interval coverage to a record scored before coverage was measured."""
+    results = json.loads((run / "results.json").read_text())
+    c, names = results["config"], scored["targets"]
+    truth = [results["true_values"][n]["value"] for n in names]
+    targets = make_policies(names, c["env_id"], c["policy_dir"])
+    for kind in methods(scored):
+        for way in WAYS:
+            scored[kind]["ways"][way]["coverage"] = []
+        for seed in results["estimate_details"][kind]:
+            model = PolicyConditionedWorldModel.load(run / f"seed{seed}" / f"{kind.lower()}.pt").eval()
+            for way, est in estimates_per_way(model, targets, **_ope_kwargs(c, seed, dataset)).items():
+                scored[kind]["ways"][way]["coverage"].append(calibration(truth, [[est[n] for n in names]])["coverage"])
+
+
+def _ope_kwargs(c: dict, seed, dataset) -> dict:
+    return dict(num_rollouts=c["num_rollouts"], max_steps=c["eval_max_steps"] or c["max_steps"], gamma=c["gamma"],
+                seed=int(seed), initial_observations=dataset, env_id=c["env_id"], confidence=c["confidence"],
+                progress=False)
 
 
 def score_run(run: Path, dataset: TrajectoryDataset) -> dict:
@@ -59,7 +92,8 @@ def score_run(run: Path, dataset: TrajectoryDataset) -> dict:
         out[kind] = {"train_s": [training[seed]["train_s"] for seed in by_seed],
                      "updates": training[next(iter(by_seed))]["updates"],
                      "ways": {way: {"behaviour_error": [], "holdout_return_error": [], "holdout_replay_mse": [],
-                                    "ope_error": [], "spearman": [], "regret@1": [], "lengths": []} for way in WAYS}}
+                                    "ope_error": [], "spearman": [], "regret@1": [], "coverage": [],
+                                    "lengths": []} for way in WAYS}}
         rows = out[kind]["ways"]
         for seed in by_seed:
             model = PolicyConditionedWorldModel.load(run / f"seed{seed}" / f"{kind.lower()}.pt").eval()
@@ -68,14 +102,13 @@ def score_run(run: Path, dataset: TrajectoryDataset) -> dict:
                                  "with --ensemble-size K (K >= 2)")
             holdout = WorldModelTrainer(model, dataset, TrainingConfig(seed=int(seed), logger=None,
                                                                        progress=False)).holdout_data
+            kwargs = _ope_kwargs(c, seed, dataset)
+            estimates = estimates_per_way(model, targets, **kwargs)
             for way in WAYS:
                 replay = replay_errors(model, holdout, gamma=c["gamma"], member_sampling=way)
-                kwargs = dict(num_rollouts=c["num_rollouts"], max_steps=c["eval_max_steps"] or c["max_steps"],
-                              gamma=c["gamma"], seed=int(seed), initial_observations=dataset,
-                              env_id=c["env_id"], member_sampling=way, progress=False)
-                est = evaluate(model, targets, **kwargs)
+                est = estimates[way]
                 # the behaviour policies in closed loop, scored against their own returns in the data
-                behaving = evaluate(model, behaviour, **kwargs)
+                behaving = evaluate(model, behaviour, member_sampling=way, member_intervals=False, **kwargs)
                 values = [est[n].value for n in names]
                 r = rows[way]
                 r["behaviour_error"].append(absolute_error([data_values[n] for n in behaviour],
@@ -85,6 +118,7 @@ def score_run(run: Path, dataset: TrajectoryDataset) -> dict:
                 r["ope_error"].append(absolute_error(truth, values))
                 r["spearman"].append(rank_correlation(truth, values))
                 r["regret@1"].append(regret_at_k(truth, values, 1))
+                r["coverage"].append(calibration(truth, [[est[n] for n in names]])["coverage"])
                 r["lengths"].append([est[n].mean_length for n in names])
                 print(f"{run.name} {kind} seed {seed} {way}: holdout return error "
                       f"{r['holdout_return_error'][-1]:.4f}, OPE error {r['ope_error'][-1]:.3f}", flush=True)
@@ -102,14 +136,14 @@ def report(run: Path, scored: dict) -> None:
         print(f"\n{run}, {kind}, {len(train_s)} seeds, {scored[kind]['updates']} updates, training "
               f"{cell(train_s, '.0f')} s per ensemble\n")
         print("| member sampling | behaviour policies' abs. error | holdout replay: ensemble return error "
-              "| holdout replay MSE | OPE abs. error | Spearman | regret@1 | mean abs(imagined/real length - 1) |")
-        print("|---|---|---|---|---|---|---|---|")
+              "| holdout replay MSE | OPE abs. error | Spearman | regret@1 | coverage | mean abs(imagined/real length - 1) |")
+        print("|---|---|---|---|---|---|---|---|---|")
         for way, r in rows.items():
             ratio = [float(np.mean(np.abs(np.array(x) / true_len - 1))) for x in r["lengths"]]
             print(f"| {way} | {cell(r['behaviour_error'])} | {cell(r['holdout_return_error'], '.4f')} "
                   f"| {cell(r['holdout_replay_mse'], '.4f')} "
                   f"| {cell(r['ope_error'])} | {cell(r['spearman'], '.2f')} | {cell(r['regret@1'])} "
-                  f"| {cell(ratio, '.2f')} |")
+                  f"| {cell(r['coverage'], '.2f')} | {cell(ratio, '.2f')} |")
         # per seed, the way each data-only score prefers
         for score in ("behaviour_error", "holdout_return_error"):
             picked = [min(WAYS, key=lambda w: rows[w][score][i]) for i in range(len(rows["mean"]["ope_error"]))]
@@ -126,8 +160,8 @@ def summary(runs: dict[Path, dict]) -> None:
     """One row per run and method: every way's behaviour-policy and target errors side by side."""
     ways = " / ".join(WAYS)
     print(f"\n| run | method | updates | training s | behaviour policies' error ({ways}) | OPE abs. error ({ways}) "
-          f"| Spearman ({ways}) | way the behaviour error picks per seed: its OPE error |")
-    print("|---|---|---|---|---|---|---|---|")
+          f"| Spearman ({ways}) | coverage ({ways}) | way the behaviour error picks per seed: its OPE error |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for run, scored in runs.items():
         for kind in methods(scored):
             rows = scored[kind]["ways"]
@@ -138,6 +172,7 @@ def summary(runs: dict[Path, dict]) -> None:
             picked = [min(WAYS, key=lambda w: rows[w]["behaviour_error"][i]) for i in range(len(rows["mean"]["ope_error"]))]
             print(f"| {run.name} | {kind} | {scored[kind]['updates']} | {cell(scored[kind]['train_s'], '.0f')} "
                   f"| {each('behaviour_error')} | {each('ope_error')} | {each('spearman', '.2f')} "
+                  f"| {each('coverage', '.2f')} "
                   f"| {cell([rows[w]['ope_error'][i] for i, w in enumerate(picked)])} |")
 
 
@@ -186,6 +221,9 @@ def main():
         saved = run / "propagation.json"  # a scored run is read back, not rolled out again
         if saved.is_file():
             runs[run] = json.loads(saved.read_text())
+            if "coverage" not in runs[run][methods(runs[run])[0]]["ways"]["mean"]:  # scored before coverage
+                add_coverage(run, TrajectoryDataset.load(folder), runs[run])
+                saved.write_text(json.dumps(runs[run], indent=1))
         else:
             runs[run] = score_run(run, TrajectoryDataset.load(folder))
             saved.write_text(json.dumps(runs[run], indent=1))
