@@ -94,8 +94,9 @@ SHARD_ROWS = 1024
 
 
 def _rows_per_policy(model, kwargs: Mapping) -> int:
-    """Rows one policy takes in evaluate's batch: every ensemble member rolls out
-    ``num_rollouts`` times unless members are drawn per step."""
+    """Rows one policy takes in evaluate's batch of its chosen way: ``num_rollouts`` per member
+    when each rollout follows one member, else ``num_rollouts`` rows that every member steps
+    (the members' own rollouts for the interval then run in batches of the same size)."""
     members = model.ensemble_size if kwargs.get("member_sampling", OPE_MEMBER_SAMPLING) == "trajectory" else 1
     return int(kwargs.get("num_rollouts", 10)) * members
 

@@ -138,11 +138,12 @@ def evaluate(
     including each rollout's first done. Rollouts of several policies share one batched model
     call per step (``batch_policies``), with at most ``max_batch_size`` rows per batch.
 
-    With an ensemble of ``K`` members every member rolls out ``num_rollouts`` times from the
-    same starts (``K * num_rollouts`` rows per policy, all in the same batched calls; a rollout
-    follows one member for its whole length). The estimate then carries each member's value
-    and an epistemic interval from their spread: how far another independently trained model
-    could land, which a single model's rollout interval cannot say.
+    With an ensemble of ``K`` members each step takes the members' mean prediction (the default
+    ``member_sampling="mean"``), and every member also rolls out ``num_rollouts`` times on its
+    own from the same starts (``K * num_rollouts`` rows per policy, in batched calls). The
+    estimate then carries each member's value and an interval from their spread: how far
+    another independently trained model could land, which a single model's rollout interval
+    cannot say.
 
     Args:
         model_or_env: a world model (a :class:`~torchrl_pcm.envs.PCMEnv` is built with
