@@ -1,0 +1,93 @@
+"""PCM against PAM across finished benchmark runs: at equal updates and at equal CPU time.
+
+    PYTHONPATH=. python benchmarks/compare_runs.py /tmp/rep/hopper-pcm-8000 /tmp/rep/hopper-pam-8000 \
+        /tmp/rep/hopper-pam-equal --plot docs/img/replay-hopper-budgets.png
+
+Reads each ``torchrl-pcm benchmark --out DIR`` folder's ``results.json`` (the runs must share
+their targets and true values, e.g. via ``--reuse``) and prints one row per run and method:
+updates, training CPU-s and wall-s per model (``train_cpu_s``, kept since the benchmark records
+it), best holdout MSE, the OPE metrics (mean ± std over seeds) and the imagined episode length
+of the target that lives longest in the real env. ``--plot`` draws the OPE error against the
+training CPU-s, one point per seed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+def cell(xs, fmt=".3f") -> str:
+    return f"{np.mean(xs):{fmt}} ± {np.std(xs, ddof=1) if len(xs) > 1 else 0.0:{fmt}}"
+
+
+def rows(run: Path) -> list[dict]:
+    """One record per method of a run, each measure a list over seeds."""
+    results = json.loads((run / "results.json").read_text())
+    truth = results["true_values"]
+    longest = max(truth, key=lambda n: truth[n]["mean_length"])
+    out = []
+    for kind, by_seed in results["training"].items():
+        if kind == "FQE":
+            continue
+        seeds = list(by_seed)
+        if any("train_cpu_s" not in by_seed[s] for s in seeds):
+            raise SystemExit(f"{run}: no train_cpu_s in results.json (a run made before the benchmark kept it)")
+        summary = results["summary"][kind]
+        out.append({
+            "run": run.name, "method": kind, "updates": by_seed[seeds[0]]["updates"], "targets": sorted(truth),
+            "cpu_s": [by_seed[s]["train_cpu_s"] for s in seeds], "wall_s": [by_seed[s]["train_s"] for s in seeds],
+            "holdout": [by_seed[s]["holdout_mse"] for s in seeds],
+            "error": summary["absolute_error"]["per_seed"], "spearman": summary["rank_correlation"]["per_seed"],
+            "regret": summary["regret@1"]["per_seed"],
+            "longest": longest, "real_length": truth[longest]["mean_length"],
+            "imagined_length": [results["estimate_details"][kind][s][longest]["mean_length"] for s in seeds],
+        })
+    return out
+
+
+def plot(records: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 4.5))
+    for i, r in enumerate(records):
+        marker = "o" if r["method"] == "PCM" else "s"
+        ax.errorbar(np.mean(r["cpu_s"]), np.mean(r["error"]), xerr=np.std(r["cpu_s"]), yerr=np.std(r["error"]),
+                    fmt=marker, color=f"C{i}", capsize=3, label=f"{r['method']} {r['updates']} updates")
+        ax.scatter(r["cpu_s"], r["error"], marker=marker, color=f"C{i}", s=12, alpha=0.5)
+    ax.set(xlabel="training CPU-s per model", ylabel="normalised abs. error (targets)", ylim=(0, None))
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    print(f"plot: {path}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("runs", type=Path, nargs="+", help="finished benchmark --out folders on the same targets")
+    parser.add_argument("--plot", type=Path, help="write the figure here")
+    args = parser.parse_args()
+    records = [r for run in args.runs for r in rows(run)]
+    if len({tuple(r["targets"]) for r in records}) > 1:
+        raise SystemExit("the runs have different targets: compare runs made with --reuse of one run")
+    r0 = records[0]
+    print(f"\n| run | method | updates | training CPU-s | training wall-s | best holdout MSE | OPE abs. error "
+          f"| Spearman | regret@1 | `{r0['longest']}` imagined steps (real {r0['real_length']:.0f}) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for r in records:
+        print(f"| {r['run']} | {r['method']} | {r['updates']} | {cell(r['cpu_s'], '.0f')} | {cell(r['wall_s'], '.0f')} "
+              f"| {cell(r['holdout'], '.4f')} | {cell(r['error'])} | {cell(r['spearman'])} | {cell(r['regret'])} "
+              f"| {cell(r['imagined_length'], '.0f')} |")
+    if args.plot:
+        plot(records, args.plot)
+
+
+if __name__ == "__main__":
+    main()
