@@ -7,7 +7,10 @@ return against each target's true value, and the share of the target's real stat
 episodes in the simulator, seeds apart from the truth's) that lie outside the model's clamp
 range (the data's observation range widened by ``PCMEnv``'s default ``obs_margin``, 10% of the
 span) in at least one dimension. A model cannot imagine such a state: a target that lives there
-is valued from the data's edge. The true values only describe; nothing is chosen on them.
+is valued from the data's edge. ``--margins M ...`` then rolls the run's saved models out
+again with those clamp margins (``PCMEnv(obs_margin=M)``), the same OPE otherwise: if the error
+falls as the range widens, the clamp binds. The true values only describe; nothing is chosen
+on them (the benchmark's default margin is not changed by this).
 """
 
 from __future__ import annotations
@@ -16,18 +19,23 @@ import argparse
 import json
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from torchrl_pcm.benchmark import behaviour_values, make_policies
 from torchrl_pcm.data import TrajectoryDataset, collect
+from torchrl_pcm.envs import PCMEnv
+from torchrl_pcm.evaluation import evaluate
+from torchrl_pcm.metrics import absolute_error
+from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
 MARGIN = 0.1  # PCMEnv's default obs_margin
 
 
-def coverage(run: Path, episodes: int) -> None:
+def coverage(run: Path, data_dir: Path, episodes: int):
     results = json.loads((run / "results.json").read_text())
     c = results["config"]
-    data = TrajectoryDataset.load(run / "data")
+    data = TrajectoryDataset.load(data_dir)
     obs = data.data["observation"]
     low, high = obs.min(0).values, obs.max(0).values
     low, high = low - MARGIN * (high - low), high + MARGIN * (high - low)
@@ -43,16 +51,49 @@ def coverage(run: Path, episodes: int) -> None:
         outside = ((real < low) | (real > high)).any(-1).float().mean().item()
         value = results["true_values"][name]["value"]
         print(f"| {name} | {value:.0f} | {'yes' if value > best else 'no'} | {100 * outside:.0f}% |")
+    return results, data, policies
+
+
+def margins(run: Path, results: dict, data, policies: dict, obs_margins: list[float]) -> None:
+    c, names = results["config"], list(results["true_values"])
+    truth = [results["true_values"][n]["value"] for n in names]
+    print(f"\n{run.name}: OPE abs. error (mean ± std over seeds) by clamp margin\n")
+    print("| method | " + " | ".join(f"margin {m:g}" for m in obs_margins) + " |")
+    print("|---|" + "---|" * len(obs_margins))
+    for kind, by_seed in results["estimate_details"].items():
+        if kind == "FQE":
+            continue
+        cells = []
+        for m in obs_margins:
+            errors = []
+            for seed in by_seed:
+                model = PolicyConditionedWorldModel.load(run / f"seed{seed}" / f"{kind.lower()}.pt").eval()
+                env = PCMEnv(model, data, env_id=c["env_id"], max_steps=c["eval_max_steps"] or c["max_steps"],
+                             obs_margin=m, member_sampling=c.get("member_sampling", "trajectory"), seed=int(seed))
+                est = evaluate(env, policies, num_rollouts=c["num_rollouts"], gamma=c["gamma"], seed=int(seed),
+                               max_steps=c["eval_max_steps"] or c["max_steps"], progress=False)
+                errors.append(absolute_error(truth, [est[n].value for n in names]))
+            cells.append(f"{np.mean(errors):.3f} ± {np.std(errors, ddof=1) if len(errors) > 1 else 0.0:.3f}")
+        print(f"| {kind} | " + " | ".join(cells) + " |")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("runs", type=Path, nargs="+", help="finished benchmark --out folders (with data/)")
+    parser.add_argument("--data", type=Path, nargs="+",
+                        help="each run's dataset folder, one for all or one per run (default: RUN/data)")
     parser.add_argument("--episodes", type=int, default=2, help="real episodes per target")
+    parser.add_argument("--margins", type=float, nargs="*", default=[],
+                        help="clamp margins to re-evaluate the run's saved models with (e.g. 0.1 0.5 2)")
     args = parser.parse_args()
+    data = args.data or [run / "data" for run in args.runs]
+    if len(data) not in (1, len(args.runs)):
+        parser.error(f"--data takes one folder or one per run ({len(args.runs)}), got {len(data)}")
     torch.set_num_threads(1)
-    for run in args.runs:
-        coverage(run, args.episodes)
+    for run, folder in zip(args.runs, data * len(args.runs) if len(data) == 1 else data):
+        found = coverage(run, folder, args.episodes)
+        if args.margins:
+            margins(run, *found, args.margins)
 
 
 if __name__ == "__main__":
