@@ -66,7 +66,7 @@ PRESETS: dict[str, dict] = {
         targets=_HALFCHEETAH_ZOO_TARGETS,
     ),
     # data like D4RL's medium-replay: every rollout of one ARS training run (2560 Hopper episodes
-    # of rising quality, about 330k transitions; HalfCheetah: every other iteration's 16
+    # of rising quality, about 410k transitions; HalfCheetah: every other iteration's 16
     # episodes, 320k transitions), about a minute of collection on one core each
     "hopper-replay": dict(
         env_id="Hopper-v5", policy_dir="{zoo}/Hopper-v5",
