@@ -19,9 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-
-def cell(xs, fmt=".3f") -> str:
-    return f"{np.mean(xs):{fmt}} ± {np.std(xs, ddof=1) if len(xs) > 1 else 0.0:{fmt}}"
+from benchmarks._tables import cell
 
 
 def rows(run: Path) -> list[dict]:

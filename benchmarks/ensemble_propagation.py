@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from benchmarks._tables import cell, data_folders
 from torchrl_pcm.benchmark import behaviour_values, make_policies
 from torchrl_pcm.data import TrajectoryDataset
 from torchrl_pcm.data.replay_run import is_replay_spec
@@ -34,10 +35,6 @@ from torchrl_pcm.training.validation import replay_errors
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
 WAYS = ("trajectory", "step", "mean")
-
-
-def cell(xs, fmt=".3f") -> str:
-    return f"{np.mean(xs):{fmt}} ± {np.std(xs, ddof=1) if len(xs) > 1 else 0.0:{fmt}}"
 
 
 def estimates_per_way(model, policies, **kwargs) -> dict:
@@ -212,12 +209,9 @@ def main():
                         help="each run's dataset folder, one for all or one per run (default: RUN/data)")
     parser.add_argument("--plot", type=Path, help="write the figure here")
     args = parser.parse_args()
-    data = args.data or [run / "data" for run in args.runs]
-    if len(data) not in (1, len(args.runs)):
-        parser.error(f"--data takes one folder or one per run ({len(args.runs)}), got {len(data)}")
     torch.set_num_threads(1)
     runs = {}
-    for run, folder in zip(args.runs, data * len(args.runs) if len(data) == 1 else data):
+    for run, folder in zip(args.runs, data_folders(parser, args.runs, args.data)):
         saved = run / "propagation.json"  # a scored run is read back, not rolled out again
         if saved.is_file():
             runs[run] = json.loads(saved.read_text())

@@ -19,9 +19,9 @@ import argparse
 import json
 from pathlib import Path
 
-import numpy as np
 import torch
 
+from benchmarks._tables import cell, data_folders
 from torchrl_pcm.benchmark import behaviour_values, make_policies
 from torchrl_pcm.data import TrajectoryDataset, collect
 from torchrl_pcm.envs import PCMEnv
@@ -73,7 +73,7 @@ def margins(run: Path, results: dict, data, policies: dict, obs_margins: list[fl
                 est = evaluate(env, policies, num_rollouts=c["num_rollouts"], gamma=c["gamma"], seed=int(seed),
                                max_steps=c["eval_max_steps"] or c["max_steps"], progress=False)
                 errors.append(absolute_error(truth, [est[n].value for n in names]))
-            cells.append(f"{np.mean(errors):.3f} ± {np.std(errors, ddof=1) if len(errors) > 1 else 0.0:.3f}")
+            cells.append(cell(errors))
         print(f"| {kind} | " + " | ".join(cells) + " |")
 
 
@@ -86,11 +86,8 @@ def main() -> None:
     parser.add_argument("--margins", type=float, nargs="*", default=[],
                         help="clamp margins to re-evaluate the run's saved models with (e.g. 0.1 0.5 2)")
     args = parser.parse_args()
-    data = args.data or [run / "data" for run in args.runs]
-    if len(data) not in (1, len(args.runs)):
-        parser.error(f"--data takes one folder or one per run ({len(args.runs)}), got {len(data)}")
     torch.set_num_threads(1)
-    for run, folder in zip(args.runs, data * len(args.runs) if len(data) == 1 else data):
+    for run, folder in zip(args.runs, data_folders(parser, args.runs, args.data)):
         found = coverage(run, folder, args.episodes)
         if args.margins:
             margins(run, *found, args.margins)
