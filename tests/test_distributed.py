@@ -33,13 +33,13 @@ SPECS = [
 OPE = dict(num_rollouts=4, max_steps=60)
 
 
-def drifting_model() -> PolicyConditionedWorldModel:
+def drifting_model(ensemble_size: int = 1) -> PolicyConditionedWorldModel:
     """An untrained Hopper-sized model whose small random steps tip the hopper over after
     20-80 steps, at a different step per policy and start (so rows finish unevenly)."""
     torch.manual_seed(0)
     model = PolicyConditionedWorldModel(WorldModelConfig(
         obs_dim=OBS, act_dim=ACT, hidden_size=16, num_layers=2, encoder_hidden_size=8,
-        embedding_size=4, decoder_hidden_size=8, decoder_layers=2))
+        embedding_size=4, decoder_hidden_size=8, decoder_layers=2, ensemble_size=ensemble_size))
     model.set_normalization(dict(
         obs_mean=torch.zeros(OBS), obs_std=torch.ones(OBS), delta_mean=torch.zeros(OBS),
         delta_std=torch.full((OBS,), 0.03), reward_mean=torch.ones(1), reward_std=torch.full((1,), 0.5)))
@@ -119,6 +119,39 @@ def test_sampled_predictions_match_evaluate_with_the_same_batches(ray, model_fil
     # the default shard is one policy here (7 policies, >= 16 shards wanted): batches of 4 rows
     ref = local(drifting_model(), SPECS, sample=True, seed=3, max_batch_size=OPE["num_rollouts"])
     assert {n: e.returns for n, e in est.items()} == {n: e.returns for n, e in ref.items()}
+
+
+def test_default_shards_keep_an_ensembles_member_rollouts_in_evaluates_batches():
+    from torchrl_pcm.distributed import _member_pass, _shard_size
+
+    ensemble = drifting_model(ensemble_size=3)
+    assert _member_pass(ensemble, {}) == 3  # "mean", the default, with its member intervals
+    assert _member_pass(ensemble, {"member_sampling": "trajectory"}) == 1
+    assert _member_pass(ensemble, {"member_intervals": False}) == 1
+    assert _member_pass(drifting_model(), {}) == 1
+    for n in range(1, 400, 7):
+        for members in (1, 2, 3, 5):
+            size = _shard_size(n, 10, {}, None, members)
+            assert 1 <= size <= max(1, 1024 // 10)
+            assert size <= members or size % members == 0, (n, members, size)
+    assert _shard_size(112, 10, {}, None, 3) == 6  # 7 policies would batch its members 2, 2, 2, 1
+    assert _shard_size(112, 10, {}, 7, 3) == 7  # the caller's own size is kept
+
+
+def test_an_ensembles_sampled_intervals_match_evaluate_with_the_same_batches(ray, tmp_path):
+    """Default shards of an ensemble (mean steps and each member's own rollouts for the
+    interval, sampled): every value and member value is evaluate's with the same batches."""
+    from torchrl_pcm.distributed import evaluate_distributed
+
+    ensemble = drifting_model(ensemble_size=2)
+    ensemble.save(tmp_path / "ensemble.pt")
+    specs = [f"random,seed={i}" for i in range(65)]  # 5 policies a shard before the rounding
+    small = dict(num_rollouts=2, max_steps=20, sample=True, seed=1)
+    est = evaluate_distributed(tmp_path / "ensemble.pt", specs, workers=2, progress=False, **small)
+    ref = evaluate(ensemble, dict(make_policy(s, ENV) for s in specs), progress=False,
+                   max_batch_size=4 * small["num_rollouts"], **small)  # 4 policies a shard
+    assert all(e.member_values is not None for e in est.values())
+    assert {n: e.to_dict() for n, e in est.items()} == {n: e.to_dict() for n, e in ref.items()}
 
 
 def test_a_killed_worker_loses_no_result_and_counts_none_twice(ray, model_file, tmp_path, capsys):

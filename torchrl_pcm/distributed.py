@@ -95,23 +95,39 @@ SHARD_ROWS = 1024
 
 def _rows_per_policy(model, kwargs: Mapping) -> int:
     """Rows one policy takes in evaluate's batch of its chosen way: ``num_rollouts`` per member
-    when each rollout follows one member, else ``num_rollouts`` rows that every member steps
-    (the members' own rollouts for the interval then run in batches of the same size)."""
-    members = model.ensemble_size if kwargs.get("member_sampling", OPE_MEMBER_SAMPLING) == "trajectory" else 1
-    return int(kwargs.get("num_rollouts", 10)) * members
+    when each rollout follows one member, else ``num_rollouts`` rows that every member steps."""
+    return int(kwargs.get("num_rollouts", 10)) * (model.ensemble_size if _one_member_per_rollout(kwargs) else 1)
 
 
-def _shard_size(n: int, rows: int, kwargs: Mapping, shard_size: int | None) -> int:
+def _one_member_per_rollout(kwargs: Mapping) -> bool:
+    return kwargs.get("member_sampling", OPE_MEMBER_SAMPLING) == "trajectory"
+
+
+def _member_pass(model, kwargs: Mapping) -> int:
+    """Members of the second pass evaluate makes for an ensemble stepped with ``"step"`` or
+    ``"mean"`` (every member rolled out alone, for the interval), else 1 (no second pass)."""
+    if model.ensemble_size > 1 and not _one_member_per_rollout(kwargs) and kwargs.get("member_intervals", True):
+        return model.ensemble_size
+    return 1
+
+
+def _shard_size(n: int, rows: int, kwargs: Mapping, shard_size: int | None, members: int = 1) -> int:
     """Policies per shard: at least 16 shards when there are enough policies, each at most one
     batched rollout of ``SHARD_ROWS`` (or ``max_batch_size``) rows. It depends on the policies
     and rows only, never on the number of workers, so a rerun on another cluster (or a retried
-    shard) batches every policy as before and gives the same bits."""
+    shard) batches every policy as before and gives the same bits.
+
+    ``members > 1``: evaluate's second pass rolls every member alone, ``members`` times the rows
+    per policy in batches of the same size, so ``shard // members`` policies at a time. A shard
+    larger than ``members`` is then a multiple of it: its second pass falls into whole batches,
+    cut where a single-process evaluate with the same ``max_batch_size`` cuts them."""
     if shard_size is not None:
         if isinstance(shard_size, bool) or not isinstance(shard_size, int) or shard_size < 1:
             raise ValueError(f"shard_size must be a positive int or None, got {shard_size!r}")
         return shard_size
     per_batch = max(1, int(kwargs.get("max_batch_size", SHARD_ROWS)) // max(rows, 1))
-    return max(1, min(math.ceil(n / 16), per_batch))
+    size = max(1, min(math.ceil(n / 16), per_batch))
+    return size - size % members if size > members else size
 
 
 class _ShardWorker:
@@ -186,10 +202,14 @@ def evaluate_distributed(
     """:func:`torchrl_pcm.evaluate` over the workers of a Ray cluster, one shard of policies each.
 
     Each shard is one batched rollout of ``evaluate``: ``shard_size`` consecutive policies,
-    ``shard_size * rows`` rows (``rows = num_rollouts``, times the ensemble size for
-    ensembles). The estimates are then bit for bit those of a single-process
-    ``evaluate(model, policies, max_batch_size=shard_size * rows, **evaluate_kwargs)`` (the
-    same batches), whatever the number of workers, the order the shards finish in or a retry.
+    ``shard_size * rows`` rows (``rows = num_rollouts``, times the ensemble size for an
+    ensemble with ``member_sampling="trajectory"``). An ensemble stepped with ``"step"`` or
+    ``"mean"`` (the default) also rolls every member out alone for its interval (evaluate's
+    ``member_intervals``): ensemble-size times the rows, in batches of the same size, so such a
+    shard costs about ``1 + ensemble_size`` batches. The estimates are then bit for bit those of
+    a single-process ``evaluate(model, policies, max_batch_size=shard_size * rows,
+    **evaluate_kwargs)`` (the same batches; for those intervals, when ``shard_size`` is at most
+    the ensemble size or a multiple of it, as the default is), whatever the number of workers, the order the shards finish in or a retry.
     Against a single-process call that batches differently (e.g. every policy in one batch, the
     default) they agree up to float rounding: every policy starts from the same seeded starts,
     its perturbations from their own seed, and with mean predictions (the default) its rollouts
@@ -220,8 +240,10 @@ def evaluate_distributed(
             instance this call starts is shut down at its end; one already running is kept.
         shard_size: policies per shard (default: enough for 16 shards, at most
             ``1024 // rows`` policies, or ``max_batch_size // rows`` when given; it never
-            depends on ``workers``). With ``max_batch_size`` given, a shard is cut into
-            batches of that many rows as ``evaluate`` would.
+            depends on ``workers``; for an ensemble's member intervals, a multiple of the
+            ensemble size when larger than it, so the members' own rollouts fall into the same
+            batches as in a single-process ``evaluate``). With ``max_batch_size`` given, a shard
+            is cut into batches of that many rows as ``evaluate`` would.
         policy_factory: default factory of ``PATH.pt`` state_dict specs (``"module:function"``,
             importable on the workers).
         max_retries: how many times one shard is rerun after losing its worker.
@@ -282,7 +304,7 @@ def evaluate_distributed(
         raise ValueError(f"{source} holds no initial states; pass initial_observations= "
                          "(tensor [E, obs_dim] or a TrajectoryDataset)")
     rows = _rows_per_policy(model, kwargs)
-    size = _shard_size(len(specs), rows, kwargs, shard_size)
+    size = _shard_size(len(specs), rows, kwargs, shard_size, _member_pass(model, kwargs))
     kwargs.setdefault("max_batch_size", size * rows)  # a shard is one batch
     shards = [specs[i:i + size] for i in range(0, len(specs), size)]
     workers = min(workers, len(shards))
