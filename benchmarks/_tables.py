@@ -7,9 +7,14 @@ from pathlib import Path
 import numpy as np
 
 
+def sd(xs) -> float:
+    """The seeds' sample standard deviation (``ddof=1``, as the benchmark's ``seed_std``; 0 for one seed)."""
+    return float(np.std(xs, ddof=1)) if len(xs) > 1 else 0.0
+
+
 def cell(xs, fmt=".3f") -> str:
-    """``mean ± std`` over seeds (``ddof=1``; 0 for one seed)."""
-    return f"{np.mean(xs):{fmt}} ± {np.std(xs, ddof=1) if len(xs) > 1 else 0.0:{fmt}}"
+    """``mean ± sd`` over seeds."""
+    return f"{np.mean(xs):{fmt}} ± {sd(xs):{fmt}}"
 
 
 def data_folders(parser, runs: list[Path], data: list[Path] | None) -> list[Path]:

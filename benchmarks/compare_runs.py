@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks._tables import cell
+from benchmarks._tables import cell, sd
 
 
 def rows(run: Path) -> list[dict]:
@@ -56,7 +56,7 @@ def plot(records: list[dict], path: Path) -> None:
     fig, ax = plt.subplots(figsize=(6.5, 4.5))
     for i, r in enumerate(records):
         marker = "o" if r["method"] == "PCM" else "s"
-        ax.errorbar(np.mean(r["cpu_s"]), np.mean(r["error"]), xerr=np.std(r["cpu_s"]), yerr=np.std(r["error"]),
+        ax.errorbar(np.mean(r["cpu_s"]), np.mean(r["error"]), xerr=sd(r["cpu_s"]), yerr=sd(r["error"]),
                     fmt=marker, color=f"C{i}", capsize=3, label=f"{r['method']} {r['updates']} updates")
         ax.scatter(r["cpu_s"], r["error"], marker=marker, color=f"C{i}", s=12, alpha=0.5)
     ax.set(xlabel="training CPU-s per model", ylabel="normalised abs. error (targets)", ylim=(0, None))

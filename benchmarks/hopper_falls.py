@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from benchmarks._tables import cell, sd
 from torchrl_pcm.benchmark import CPU_MODEL, make_policies
 from torchrl_pcm.data import TrajectoryDataset
 from torchrl_pcm.envs import termination_fn
@@ -86,10 +87,6 @@ def trained_model(dataset, seed: int, updates: int, warmup, rollout_steps: int,
     return model.eval(), record
 
 
-def cell(xs, fmt=".3f") -> str:
-    return f"{np.mean(xs):{fmt}} ± {np.std(xs):{fmt}}"
-
-
 def compare(folders: list[Path], plot: Path | None) -> None:
     """One row per ``--out`` folder (rule, mean predictions), and the figure."""
     runs = {}
@@ -121,7 +118,7 @@ def compare(folders: list[Path], plot: Path | None) -> None:
         cpu = [t["train_cpu_s"] for t in run["training"]]
         rule = run["results"]["rule, mean"]
         for ax, ys in ((axes[0], [t["holdout"] for t in run["training"]]), (axes[1], rule["error"])):
-            ax.errorbar(np.mean(cpu), np.mean(ys), xerr=np.std(cpu), yerr=np.std(ys), fmt="o", color=f"C{i}",
+            ax.errorbar(np.mean(cpu), np.mean(ys), xerr=sd(cpu), yerr=sd(ys), fmt="o", color=f"C{i}",
                         capsize=3, label=name)
             ax.scatter(cpu, ys, color=f"C{i}", alpha=0.35, s=12)
         ratio = np.mean(np.asarray(rule["lengths"]), 0) / np.asarray(run["true_lengths"])

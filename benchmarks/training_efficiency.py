@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from benchmarks._tables import cell, sd
 from torchrl_pcm.benchmark import CPU_MODEL, make_policies
 from torchrl_pcm.data import TrajectoryDataset
 from torchrl_pcm.evaluation import evaluate
@@ -229,9 +230,6 @@ def report(args) -> None:
                     if any(m["updates"] == mark for m in r["marks"])]
             best = [min(h["holdout_mse"] for h in r["history"] if h["updates"] <= mark) for r, _ in rows]
 
-            def cell(xs, fmt=".3f"):
-                return f"{np.mean(xs):{fmt}} ± {np.std(xs):{fmt}}"
-
             print(f"| {setting} | {method} | {len(rows)} | {mark} | {np.mean([m['cpu_s'] for _, m in rows]):.0f} | "
                   f"{cell(best, '.4f')} | {cell([m['absolute_error'] for _, m in rows])} | "
                   f"{cell([m['spearman'] for _, m in rows])} | {cell([m['regret@1'] for _, m in rows])} |")
@@ -279,7 +277,7 @@ def _at_equal_cpu(groups: dict, budgets: list[float]) -> None:
                 cells.append("-")
                 continue
             best = [min(h["holdout_mse"] for h in r["history"] if h["cpu_s"] <= budget) for r in rs]
-            cells.append(f"{np.mean(best):.4f} ± {np.std(best):.4f}")
+            cells.append(cell(best, ".4f"))
         print(f"| {setting} | {method} | " + " | ".join(cells) + " |")
 
 
@@ -301,7 +299,7 @@ def _plot(groups: dict, path: Path) -> None:
         marks = sorted({m["updates"] for r in rs for m in r["marks"]})
         xs = [np.mean([m["cpu_s"] for r in rs for m in r["marks"] if m["updates"] == k]) for k in marks]
         ys = [[m["absolute_error"] for r in rs for m in r["marks"] if m["updates"] == k] for k in marks]
-        ax2.errorbar(xs, [np.mean(y) for y in ys], yerr=[np.std(y) for y in ys], marker="o", capsize=3,
+        ax2.errorbar(xs, [np.mean(y) for y in ys], yerr=[sd(y) for y in ys], marker="o", capsize=3,
                      color=line[0].get_color(), label=label)
     ax1.set(xlabel="CPU-seconds", ylabel="best holdout dynamics MSE (normalised)", yscale="log",
             title="holdout one-step error")
