@@ -148,6 +148,19 @@ def test_benchmark_flags_override_the_preset(captured):
     assert captured[-1].model == benchmark.CPU_MODEL and captured[-1].targets[0] == "zero"
 
 
+def test_fqe_in_a_tiny_run_records_its_cpu_time(tmp_path):
+    pytest.importorskip("d3rlpy", reason="d3rlpy not installed (extra 'fqe')")
+    c = preset("hopper-builtin", episodes_per_policy=1, max_steps=15, true_value_episodes=2,
+               seeds=(0,), methods=("FQE",), fqe_steps=3, out_dir=str(tmp_path / "run"))
+    res = run_benchmark(c)
+    saved = json.loads((tmp_path / "run" / "results.json").read_text())
+    fits = saved["training"]["FQE"]["0"]
+    # all its fits, one per target, in process CPU time beside wall (equal-CPU comparisons)
+    assert fits["steps"] == 3 and fits["train_cpu_s"] > 0 and fits["train_s"] > 0
+    assert set(saved["estimates"]["FQE"]["0"]) == set(saved["true_values"])
+    assert len(res["summary"]["FQE"]["absolute_error"]["per_seed"]) == 1
+
+
 def test_benchmark_without_preset_or_policies_is_a_one_line_error(captured, capsys):
     assert cli.main(["benchmark"]) == 2
     assert "--preset NAME" in capsys.readouterr().err

@@ -339,9 +339,10 @@ def run_benchmark(c: BenchmarkConfig, log: Callable[[str], None] | None = None) 
             log(f"seed {seed} {kind}: {trainer.updates} updates in {t_train:.0f} s, holdout MSE "
                 f"{trainer.best_score:.4f}, OPE {t_eval:.0f} s")
         if "FQE" in c.methods:
-            t = time.perf_counter()
+            t, cpu = time.perf_counter(), time.process_time()
             estimates["FQE"][seed] = _fqe(c, dataset, targets, seed)
-            train_info["FQE"][seed] = {"steps": c.fqe_steps, "train_s": time.perf_counter() - t}
+            train_info["FQE"][seed] = {"steps": c.fqe_steps, "train_s": time.perf_counter() - t,
+                                       "train_cpu_s": time.process_time() - cpu}  # all its fits
             log(f"seed {seed} FQE: {len(names)} fits in {time.perf_counter() - t:.0f} s")
 
     # measured after every estimate: no method sees them, nor the policies' random streams they use
