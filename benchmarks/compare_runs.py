@@ -1,4 +1,4 @@
-"""PCM against PAM across finished benchmark runs: at equal updates and at equal CPU time.
+"""PCM against PAM (and FQE) across finished benchmark runs: at equal updates and at equal CPU time.
 
     PYTHONPATH=. python benchmarks/compare_runs.py /tmp/rep/hopper-pcm-8000 /tmp/rep/hopper-pam-8000 \
         /tmp/rep/hopper-pam-equal --plot docs/img/replay-hopper-budgets.png
@@ -8,7 +8,8 @@ their targets and true values, e.g. via ``--reuse``) and prints one row per run 
 updates, training CPU-s and wall-s per model (``train_cpu_s``, kept since the benchmark records
 it), best holdout MSE, the OPE metrics (mean ± std over seeds) and the imagined episode length
 of the target that lives longest in the real env. ``--plot`` draws the OPE error against the
-training CPU-s, one point per seed.
+training CPU-s, one point per seed (PCM and PAM). An FQE row gives its steps per target and
+the CPU time of all its fits (one per target), with no holdout or imagined length.
 """
 
 from __future__ import annotations
@@ -29,22 +30,28 @@ def rows(run: Path) -> list[dict]:
     longest = max(truth, key=lambda n: truth[n]["mean_length"])
     out = []
     for kind, by_seed in results["training"].items():
-        if kind == "FQE":
-            continue
         seeds = list(by_seed)
         if any("train_cpu_s" not in by_seed[s] for s in seeds):
-            raise SystemExit(f"{run}: no train_cpu_s in results.json (a run made before the benchmark kept it)")
+            raise SystemExit(f"{run}: no train_cpu_s for {kind} in results.json (a run made before the "
+                             "benchmark kept it)")
         summary = results["summary"][kind]
+        fqe = kind == "FQE"  # no model: fitted steps per target, no holdout, no imagined episodes
         out.append({
-            "run": run.name, "method": kind, "updates": by_seed[seeds[0]]["updates"], "targets": sorted(truth),
+            "run": run.name, "method": kind, "targets": sorted(truth),
+            "updates": f"{by_seed[seeds[0]]['steps']} steps" if fqe else by_seed[seeds[0]]["updates"],
             "cpu_s": [by_seed[s]["train_cpu_s"] for s in seeds], "wall_s": [by_seed[s]["train_s"] for s in seeds],
-            "holdout": [by_seed[s]["holdout_mse"] for s in seeds],
+            "holdout": None if fqe else [by_seed[s]["holdout_mse"] for s in seeds],
             "error": summary["absolute_error"]["per_seed"], "spearman": summary["rank_correlation"]["per_seed"],
             "regret": summary["regret@1"]["per_seed"],
             "longest": longest, "real_length": truth[longest]["mean_length"],
-            "imagined_length": [results["estimate_details"][kind][s][longest]["mean_length"] for s in seeds],
+            "imagined_length": None if fqe else [results["estimate_details"][kind][s][longest]["mean_length"]
+                                                 for s in seeds],
         })
     return out
+
+
+def optional(xs, fmt) -> str:
+    return "-" if xs is None else cell(xs, fmt)
 
 
 def plot(records: list[dict], path: Path) -> None:
@@ -54,7 +61,7 @@ def plot(records: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6.5, 4.5))
-    for i, r in enumerate(records):
+    for i, r in enumerate(r for r in records if r["method"] != "FQE"):  # FQE's diverged fits are off any scale
         marker = "o" if r["method"] == "PCM" else "s"
         ax.errorbar(np.mean(r["cpu_s"]), np.mean(r["error"]), xerr=sd(r["cpu_s"]), yerr=sd(r["error"]),
                     fmt=marker, color=f"C{i}", capsize=3, label=f"{r['method']} {r['updates']} updates")
@@ -81,8 +88,8 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|---|---|")
     for r in records:
         print(f"| {r['run']} | {r['method']} | {r['updates']} | {cell(r['cpu_s'], '.0f')} | {cell(r['wall_s'], '.0f')} "
-              f"| {cell(r['holdout'], '.4f')} | {cell(r['error'])} | {cell(r['spearman'])} | {cell(r['regret'])} "
-              f"| {cell(r['imagined_length'], '.0f')} |")
+              f"| {optional(r['holdout'], '.4f')} | {cell(r['error'])} | {cell(r['spearman'])} | {cell(r['regret'])} "
+              f"| {optional(r['imagined_length'], '.0f')} |")
     if args.plot:
         plot(records, args.plot)
 
