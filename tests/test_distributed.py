@@ -136,6 +136,7 @@ def test_default_shards_keep_an_ensembles_member_rollouts_in_evaluates_batches()
             assert size <= members or size % members == 0, (n, members, size)
     assert _shard_size(112, 10, {}, None, 3) == 6  # 7 policies would batch its members 2, 2, 2, 1
     assert _shard_size(112, 10, {}, 7, 3) == 7  # the caller's own size is kept
+    assert _shard_size(112, 10, {"max_batch_size": 70}, None, 3) == 7  # and the caller's batches
 
 
 def test_an_ensembles_sampled_intervals_match_evaluate_with_the_same_batches(ray, tmp_path):

@@ -118,16 +118,20 @@ def _shard_size(n: int, rows: int, kwargs: Mapping, shard_size: int | None, memb
     shard) batches every policy as before and gives the same bits.
 
     ``members > 1``: evaluate's second pass rolls every member alone, ``members`` times the rows
-    per policy in batches of the same size, so ``shard // members`` policies at a time. A shard
-    larger than ``members`` is then a multiple of it: its second pass falls into whole batches,
-    cut where a single-process evaluate with the same ``max_batch_size`` cuts them."""
+    per policy in batches of the same size (``shard * rows``, the default ``max_batch_size``), so
+    ``shard // members`` policies at a time. A shard larger than ``members`` is then a multiple
+    of it: its second pass falls into whole batches, cut where a single-process evaluate with the
+    same ``max_batch_size`` cuts them. A caller's own ``max_batch_size`` sets the batches itself;
+    the size is not rounded then."""
     if shard_size is not None:
         if isinstance(shard_size, bool) or not isinstance(shard_size, int) or shard_size < 1:
             raise ValueError(f"shard_size must be a positive int or None, got {shard_size!r}")
         return shard_size
     per_batch = max(1, int(kwargs.get("max_batch_size", SHARD_ROWS)) // max(rows, 1))
     size = max(1, min(math.ceil(n / 16), per_batch))
-    return size - size % members if size > members else size
+    if "max_batch_size" in kwargs or size <= members:
+        return size
+    return size - size % members
 
 
 class _ShardWorker:
@@ -209,7 +213,8 @@ def evaluate_distributed(
     shard costs about ``1 + ensemble_size`` batches. The estimates are then bit for bit those of
     a single-process ``evaluate(model, policies, max_batch_size=shard_size * rows,
     **evaluate_kwargs)`` (the same batches; for those intervals, when ``shard_size`` is at most
-    the ensemble size or a multiple of it, as the default is), whatever the number of workers, the order the shards finish in or a retry.
+    the ensemble size or a multiple of it, as the default is), whatever the number of workers,
+    the order the shards finish in or a retry.
     Against a single-process call that batches differently (e.g. every policy in one batch, the
     default) they agree up to float rounding: every policy starts from the same seeded starts,
     its perturbations from their own seed, and with mean predictions (the default) its rollouts
