@@ -122,21 +122,21 @@ def test_sampled_predictions_match_evaluate_with_the_same_batches(ray, model_fil
 
 
 def test_default_shards_keep_an_ensembles_member_rollouts_in_evaluates_batches():
-    from torchrl_pcm.distributed import _member_pass, _shard_size
+    from torchrl_pcm.shards import member_pass, policies_per_shard
 
     ensemble = drifting_model(ensemble_size=3)
-    assert _member_pass(ensemble, {}) == 3  # "mean", the default, with its member intervals
-    assert _member_pass(ensemble, {"member_sampling": "trajectory"}) == 1
-    assert _member_pass(ensemble, {"member_intervals": False}) == 1
-    assert _member_pass(drifting_model(), {}) == 1
+    assert member_pass(ensemble, {}) == 3  # "mean", the default, with its member intervals
+    assert member_pass(ensemble, {"member_sampling": "trajectory"}) == 1
+    assert member_pass(ensemble, {"member_intervals": False}) == 1
+    assert member_pass(drifting_model(), {}) == 1
     for n in range(1, 400, 7):
         for members in (1, 2, 3, 5):
-            size = _shard_size(n, 10, {}, None, members)
+            size = policies_per_shard(n, 10, {}, None, members)
             assert 1 <= size <= max(1, 1024 // 10)
             assert size <= members or size % members == 0, (n, members, size)
-    assert _shard_size(112, 10, {}, None, 3) == 6  # 7 policies would batch its members 2, 2, 2, 1
-    assert _shard_size(112, 10, {}, 7, 3) == 7  # the caller's own size is kept
-    assert _shard_size(112, 10, {"max_batch_size": 70}, None, 3) == 7  # and the caller's batches
+    assert policies_per_shard(112, 10, {}, None, 3) == 6  # 7 policies would batch its members 2, 2, 2, 1
+    assert policies_per_shard(112, 10, {}, 7, 3) == 7  # the caller's own size is kept
+    assert policies_per_shard(112, 10, {"max_batch_size": 70}, None, 3) == 7  # and the caller's batches
 
 
 def test_an_ensembles_sampled_intervals_match_evaluate_with_the_same_batches(ray, tmp_path):

@@ -29,7 +29,7 @@ import torch
 
 from torchrl_pcm.evaluation.results import ValueEstimate
 from torchrl_pcm.evaluation.selection import SelectionResult, select
-from torchrl_pcm.keys import OPE_MEMBER_SAMPLING
+from torchrl_pcm.shards import member_pass, policies_per_shard, rows_per_policy
 
 __all__ = ["evaluate_distributed", "select_distributed"]
 
@@ -85,53 +85,6 @@ def _check_specs(policy_specs) -> list[str]:
         seen.add(spec.strip())
         specs.append(spec)
     return specs
-
-
-# rows of one shard's batched rollout by default: ~100 policies of 10 rollouts, about where
-# evaluate's batching stops getting cheaper per policy on CPU (measured: 13.9 ms per policy at
-# 125 policies, 17.8 ms at 25, tiny model, 50 steps)
-SHARD_ROWS = 1024
-
-
-def _rows_per_policy(model, kwargs: Mapping) -> int:
-    """Rows one policy takes in evaluate's batch of its chosen way: ``num_rollouts`` per member
-    when each rollout follows one member, else ``num_rollouts`` rows that every member steps."""
-    return int(kwargs.get("num_rollouts", 10)) * (model.ensemble_size if _one_member_per_rollout(kwargs) else 1)
-
-
-def _one_member_per_rollout(kwargs: Mapping) -> bool:
-    return kwargs.get("member_sampling", OPE_MEMBER_SAMPLING) == "trajectory"
-
-
-def _member_pass(model, kwargs: Mapping) -> int:
-    """Members of the second pass evaluate makes for an ensemble stepped with ``"step"`` or
-    ``"mean"`` (every member rolled out alone, for the interval), else 1 (no second pass)."""
-    if model.ensemble_size > 1 and not _one_member_per_rollout(kwargs) and kwargs.get("member_intervals", True):
-        return model.ensemble_size
-    return 1
-
-
-def _shard_size(n: int, rows: int, kwargs: Mapping, shard_size: int | None, members: int = 1) -> int:
-    """Policies per shard: at least 16 shards when there are enough policies, each at most one
-    batched rollout of ``SHARD_ROWS`` (or ``max_batch_size``) rows. It depends on the policies
-    and rows only, never on the number of workers, so a rerun on another cluster (or a retried
-    shard) batches every policy as before and gives the same bits.
-
-    ``members > 1``: evaluate's second pass rolls every member alone, ``members`` times the rows
-    per policy in batches of the same size (``shard * rows``, the default ``max_batch_size``), so
-    ``shard // members`` policies at a time. A shard larger than ``members`` is then a multiple
-    of it: its second pass falls into whole batches, cut where a single-process evaluate with the
-    same ``max_batch_size`` cuts them. A caller's own ``max_batch_size`` sets the batches itself;
-    the size is not rounded then."""
-    if shard_size is not None:
-        if isinstance(shard_size, bool) or not isinstance(shard_size, int) or shard_size < 1:
-            raise ValueError(f"shard_size must be a positive int or None, got {shard_size!r}")
-        return shard_size
-    per_batch = max(1, int(kwargs.get("max_batch_size", SHARD_ROWS)) // max(rows, 1))
-    size = max(1, min(math.ceil(n / 16), per_batch))
-    if "max_batch_size" in kwargs or size <= members:
-        return size
-    return size - size % members
 
 
 class _ShardWorker:
@@ -308,8 +261,8 @@ def evaluate_distributed(
     if starts is None and model.initial_observations is None:
         raise ValueError(f"{source} holds no initial states; pass initial_observations= "
                          "(tensor [E, obs_dim] or a TrajectoryDataset)")
-    rows = _rows_per_policy(model, kwargs)
-    size = _shard_size(len(specs), rows, kwargs, shard_size, _member_pass(model, kwargs))
+    rows = rows_per_policy(model, kwargs)
+    size = policies_per_shard(len(specs), rows, kwargs, shard_size, member_pass(model, kwargs))
     kwargs.setdefault("max_batch_size", size * rows)  # a shard is one batch
     shards = [specs[i:i + size] for i in range(0, len(specs), size)]
     workers = min(workers, len(shards))
