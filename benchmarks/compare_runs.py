@@ -9,7 +9,8 @@ updates, training CPU-s and wall-s per model (``train_cpu_s``, kept since the be
 it), best holdout MSE, the OPE metrics (mean ± std over seeds) and the imagined episode length
 of the target that lives longest in the real env. ``--plot`` draws the OPE error against the
 training CPU-s, one point per seed (PCM and PAM). An FQE row gives its steps per target and
-the CPU time of all its fits (one per target), with no holdout or imagined length.
+the CPU time of all its fits (one per target, and those that chose its settings with
+``--fqe-grid``), with no holdout or imagined length; a chosen setting is shown per seed.
 """
 
 from __future__ import annotations
@@ -21,6 +22,14 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks._tables import cell, sd
+
+
+def _fqe_budget(fits: list[dict]) -> str:
+    """FQE's steps per target and, when ``--fqe-grid`` chose them, each seed's lr:interval."""
+    if "selection" not in fits[0]:
+        return f"{fits[0]['steps']} steps"
+    chosen = ", ".join(f"{f['learning_rate']:g}:{f['target_update_interval']}" for f in fits)
+    return f"{fits[0]['steps']} steps, chosen {chosen}"
 
 
 def rows(run: Path) -> list[dict]:
@@ -38,7 +47,7 @@ def rows(run: Path) -> list[dict]:
         fqe = kind == "FQE"  # no model: fitted steps per target, no holdout, no imagined episodes
         out.append({
             "run": run.name, "method": kind, "targets": sorted(truth),
-            "updates": f"{by_seed[seeds[0]]['steps']} steps" if fqe else by_seed[seeds[0]]["updates"],
+            "updates": _fqe_budget([by_seed[s] for s in seeds]) if fqe else by_seed[seeds[0]]["updates"],
             "cpu_s": [by_seed[s]["train_cpu_s"] for s in seeds], "wall_s": [by_seed[s]["train_s"] for s in seeds],
             "holdout": None if fqe else [by_seed[s]["holdout_mse"] for s in seeds],
             "error": summary["absolute_error"]["per_seed"], "spearman": summary["rank_correlation"]["per_seed"],

@@ -25,10 +25,10 @@ import numpy as np
 import torch
 
 from benchmarks._tables import cell, data_folders
-from torchrl_pcm.benchmark import behaviour_values, make_policies
+from torchrl_pcm.benchmark import make_policies
 from torchrl_pcm.data import TrajectoryDataset
 from torchrl_pcm.data.replay_run import is_replay_spec
-from torchrl_pcm.evaluation import evaluate
+from torchrl_pcm.evaluation import behaviour_values, evaluate
 from torchrl_pcm.metrics import absolute_error, calibration, rank_correlation, regret_at_k
 from torchrl_pcm.training import TrainingConfig, WorldModelTrainer
 from torchrl_pcm.training.validation import replay_errors

@@ -22,10 +22,10 @@ from pathlib import Path
 import torch
 
 from benchmarks._tables import cell, data_folders
-from torchrl_pcm.benchmark import behaviour_values, make_policies
+from torchrl_pcm.benchmark import make_policies
 from torchrl_pcm.data import TrajectoryDataset, collect
 from torchrl_pcm.envs import PCMEnv
-from torchrl_pcm.evaluation import evaluate
+from torchrl_pcm.evaluation import behaviour_values, evaluate
 from torchrl_pcm.metrics import absolute_error
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 

@@ -146,6 +146,15 @@ def test_benchmark_flags_override_the_preset(captured):
     assert cli.main(["benchmark", "--behaviour", "random", "--targets", "zero", "random,seed=1",
                      "random,seed=2", "--methods", "PAM"]) == 0
     assert captured[-1].model == benchmark.CPU_MODEL and captured[-1].targets[0] == "zero"
+    assert cli.main(["benchmark", "--preset", "hopper-zoo", "--fqe-grid", "3e-4:5", "1e-4:20"]) == 0
+    assert captured[-1].fqe_grid == ((3e-4, 5), (1e-4, 20))
+
+
+@pytest.mark.parametrize("bad", ["3e-4", "x:5", "3e-4:0", "0:5", "3e-4:2.5"])
+def test_a_bad_fqe_candidate_is_a_one_line_error(captured, capsys, bad):
+    assert cli.main(["benchmark", "--preset", "hopper-zoo", "--fqe-grid", bad]) == 2
+    assert f"expected LEARNING_RATE:TARGET_UPDATE_INTERVAL such as 3e-4:5, got {bad!r}" in capsys.readouterr().err
+    assert not captured
 
 
 def test_fqe_in_a_tiny_run_records_its_cpu_time(tmp_path):
@@ -159,6 +168,32 @@ def test_fqe_in_a_tiny_run_records_its_cpu_time(tmp_path):
     assert fits["steps"] == 3 and fits["train_cpu_s"] > 0 and fits["train_s"] > 0
     assert set(saved["estimates"]["FQE"]["0"]) == set(saved["true_values"])
     assert len(res["summary"]["FQE"]["absolute_error"]["per_seed"]) == 1
+    assert (fits["learning_rate"], fits["target_update_interval"]) == (c.fqe_lr, c.fqe_target_update_interval)
+
+
+def test_fqe_settings_chosen_per_seed_on_the_behaviour_policies(tmp_path):
+    pytest.importorskip("d3rlpy", reason="d3rlpy not installed (extra 'fqe')")
+    c = preset("hopper-builtin", episodes_per_policy=1, max_steps=15, true_value_episodes=2, seeds=(0, 1),
+               methods=("FQE",), fqe_steps=3, fqe_grid=((1e-6, 1), (1e-3, 2)), out_dir=str(tmp_path / "run"))
+    run_benchmark(c)
+    saved = json.loads((tmp_path / "run" / "results.json").read_text())
+    for seed in ("0", "1"):
+        fits = saved["training"]["FQE"][seed]
+        scores = fits["selection"]
+        assert [(s["learning_rate"], s["target_update_interval"]) for s in scores] == [(1e-6, 1), (1e-3, 2)]
+        best = min(scores, key=lambda s: s["absolute_error"])
+        assert (fits["learning_rate"], fits["target_update_interval"]) == (
+            best["learning_rate"], best["target_update_interval"])
+        # scored on the behaviour policies only, never on a target
+        assert all(set(s["values"]) == set(saved["dataset"]["behaviour_values_in_data"]) for s in scores)
+
+
+def test_fqe_grid_needs_behaviour_policies_and_valid_candidates():
+    with pytest.raises(ValueError, match="has no behaviour policies to score"):
+        preset("hopper-replay", fqe_grid=((3e-4, 5),))
+    preset("hopper-replay", fqe_grid=((3e-4, 5),), methods=("PCM", "PAM"))  # no FQE: nothing to score
+    with pytest.raises(ValueError, match="learning_rate must be > 0"):
+        preset("hopper-zoo", fqe_grid=((0.0, 5),))
 
 
 def test_benchmark_without_preset_or_policies_is_a_one_line_error(captured, capsys):

@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 from torchrl_pcm._deprecation import renamed_kwargs
+from torchrl_pcm.baselines.fqe import FQESettings
 from torchrl_pcm.benchmark_presets import CPU_MODEL as CPU_MODEL
 from torchrl_pcm.benchmark_presets import PRESETS as PRESETS
 from torchrl_pcm.benchmark_presets import make_policies as make_policies
@@ -42,7 +43,7 @@ from torchrl_pcm.data import TrajectoryDataset
 from torchrl_pcm.data.replay_run import is_replay_spec, parse_replay_spec
 from torchrl_pcm.envs.step import MEMBER_SAMPLING
 from torchrl_pcm.evaluation.results import ValueEstimate
-from torchrl_pcm.evaluation.returns import discounted_return
+from torchrl_pcm.evaluation.returns import behaviour_values as behaviour_values
 from torchrl_pcm.keys import DEFAULT_GAMMA, OPE_MEMBER_SAMPLING
 from torchrl_pcm.metrics import calibration, summarize
 from torchrl_pcm.reporting import write_json
@@ -98,6 +99,10 @@ class BenchmarkConfig:
             names ``rollouts=`` and ``horizon=`` are deprecated aliases.
         fqe_steps, fqe_batch_size, fqe_lr, fqe_target_update_interval, fqe_hidden: FQE budget,
             the same for every target.
+        fqe_grid: ``((learning_rate, target_update_interval), ...)`` to choose FQE's settings
+            from, per seed, by how well each recovers the behaviour policies' values in the data
+            (:func:`~torchrl_pcm.baselines.fqe.select_fqe_settings`; needs behaviour policies, not a
+            ``replay:`` run); ``()``: ``fqe_lr`` and ``fqe_target_update_interval`` as given.
         out_dir: output directory; ``reuse_dir``: a previous run whose dataset and true values
             are reused when their settings match (saves recollecting for ablations).
         progress: progress bars.
@@ -147,6 +152,7 @@ class BenchmarkConfig:
     fqe_lr: float = 3e-4
     fqe_target_update_interval: int = 5
     fqe_hidden: tuple[int, ...] = (256, 256)
+    fqe_grid: tuple[tuple[float, int], ...] = ()
     out_dir: str = "runs/ope-benchmark"
     reuse_dir: str | None = None
     progress: bool = False
@@ -171,6 +177,12 @@ class BenchmarkConfig:
             parse_replay_spec(self.behaviour[0])  # a bad spec fails here, before any work
         self.seeds, self.methods = tuple(self.seeds), tuple(self.methods)
         self.fqe_hidden = tuple(self.fqe_hidden)
+        self.fqe_grid = tuple((float(lr), int(interval)) for lr, interval in self.fqe_grid)
+        for lr, interval in self.fqe_grid:  # a bad candidate fails here, before any work
+            FQESettings(learning_rate=lr, target_update_interval=interval)
+        if self.fqe_grid and "FQE" in self.methods and is_replay_spec(self.behaviour[0]):
+            raise ValueError("fqe_grid scores FQE's settings on the behaviour policies' values, and a "
+                             f"training-run dataset ({self.behaviour[0]}) has no behaviour policies to score")
         self.training_config("PCM", seed=0)  # bad training settings fail here, before any work
 
     def training_config(self, kind: str, seed: int) -> TrainingConfig:
@@ -200,28 +212,6 @@ BenchmarkConfig.__init__ = renamed_kwargs(**_RENAMED)(BenchmarkConfig.__init__)
 
 
 # ---------------------------------------------------------------------------- helpers
-def behaviour_values(dataset: TrajectoryDataset, gamma: float) -> dict[str, float]:
-    """Per behaviour policy, the mean discounted return of its episodes in the data
-    (a check of the value scale that needs no target information).
-
-    Examples:
-        >>> from tensordict import TensorDict
-        >>> from torchrl_pcm.data import DatasetInfo
-        >>> td = TensorDict({"observation": torch.zeros(3, 1), "action": torch.zeros(3, 1),
-        ...     "next": {"observation": torch.zeros(3, 1), "reward": torch.ones(3, 1),
-        ...              "done": torch.tensor([False, True, True])}}, [3])
-        >>> behaviour_values(TrajectoryDataset(td, info=DatasetInfo(env_id="x", policy_names=["pi"])), 0.5)
-        {'pi': 1.25}
-    """
-    padded = dataset.padded  # zeros after each episode's end
-    disc = discounted_return(padded.get(("next", "reward")).squeeze(-1), gamma)[0]
-    out: dict[str, list[float]] = {}
-    for value, pid in zip(disc.tolist(), dataset.episode_policy_ids.tolist()):
-        name = dataset.policy_names[pid] if pid < len(dataset.policy_names) else str(pid)
-        out.setdefault(name, []).append(value)
-    return {k: float(np.mean(v)) for k, v in out.items()}
-
-
 def _train(c: BenchmarkConfig, dataset: TrajectoryDataset, kind: str, seed: int, out: Path):
     from torchrl_pcm.training import WorldModelTrainer, build_model
 
@@ -244,13 +234,20 @@ def _estimate(c: BenchmarkConfig, model, targets: dict, seed: int, dataset) -> d
                     confidence=c.confidence, member_sampling=c.member_sampling)
 
 
-def _fqe(c: BenchmarkConfig, dataset, targets: dict, seed: int) -> dict[str, ValueEstimate]:
-    from torchrl_pcm.baselines.fqe import FQESettings, fqe_evaluate
+def _fqe(c: BenchmarkConfig, dataset, targets: dict, behaviour: dict, seed: int) -> tuple[dict, dict]:
+    """FQE's estimates of the targets, and what the fit used (with its settings' selection)."""
+    from torchrl_pcm.baselines.fqe import fqe_evaluate, select_fqe_settings
 
-    settings = FQESettings(n_steps=c.fqe_steps, batch_size=c.fqe_batch_size, learning_rate=c.fqe_lr,
-                           target_update_interval=c.fqe_target_update_interval,
-                           hidden_units=c.fqe_hidden, seed=seed)
-    return fqe_evaluate(dataset, targets, gamma=c.gamma, settings=settings, progress=False)
+    def settings(lr, interval):
+        return FQESettings(n_steps=c.fqe_steps, batch_size=c.fqe_batch_size, learning_rate=lr,
+                           target_update_interval=interval, hidden_units=c.fqe_hidden, seed=seed)
+
+    chosen, info = settings(c.fqe_lr, c.fqe_target_update_interval), {"steps": c.fqe_steps}
+    if c.fqe_grid:
+        chosen, info["selection"] = select_fqe_settings(dataset, behaviour, [settings(*g) for g in c.fqe_grid],
+                                                        c.gamma, progress=c.progress)
+    info.update(learning_rate=chosen.learning_rate, target_update_interval=chosen.target_update_interval)
+    return fqe_evaluate(dataset, targets, gamma=c.gamma, settings=chosen, progress=False), info
 
 
 def _seed_mean_estimate(name: str, values: list[float], gamma: float) -> ValueEstimate:
@@ -340,10 +337,11 @@ def run_benchmark(c: BenchmarkConfig, log: Callable[[str], None] | None = None) 
                 f"{trainer.best_score:.4f}, OPE {t_eval:.0f} s")
         if "FQE" in c.methods:
             t, cpu = time.perf_counter(), time.process_time()
-            estimates["FQE"][seed] = _fqe(c, dataset, targets, seed)
-            train_info["FQE"][seed] = {"steps": c.fqe_steps, "train_s": time.perf_counter() - t,
-                                       "train_cpu_s": time.process_time() - cpu}  # all its fits
-            log(f"seed {seed} FQE: {len(names)} fits in {time.perf_counter() - t:.0f} s")
+            estimates["FQE"][seed], info = _fqe(c, dataset, targets, behaviour, seed)
+            # all its fits, those that chose its settings included
+            train_info["FQE"][seed] = dict(info, train_s=time.perf_counter() - t, train_cpu_s=time.process_time() - cpu)
+            log(f"seed {seed} FQE: lr {info['learning_rate']:g}, target update interval "
+                f"{info['target_update_interval']}, fits in {time.perf_counter() - t:.0f} s")
 
     # measured after every estimate: no method sees them, nor the policies' random streams they use
     t = time.perf_counter()

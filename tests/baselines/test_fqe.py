@@ -24,6 +24,7 @@ from torchrl_pcm.baselines.fqe import (  # noqa: E402
     fqe_evaluate,
     possible_values,
     require_d3rlpy,
+    select_fqe_settings,
     to_d3rlpy_dataset,
 )
 
@@ -183,3 +184,56 @@ def test_a_diverged_estimate_is_named_in_a_warning(monkeypatch):
     with pytest.warns(RuntimeWarning, match=r"'pi' is 3e\+05, outside \[0, 10\].*diverged"):
         est = fqe_evaluate(ds, {"pi": None}, gamma=GAMMA, settings=FQESettings(**SMALL), progress=False)
     assert est["pi"].value == pytest.approx(3.0e5)  # reported, not altered
+
+
+class _Constant(nn.Module):
+    def __init__(self, action: float):
+        super().__init__()
+        self.action = action
+
+    def forward(self, obs):
+        return torch.full((*obs.shape[:-1], 1), self.action)
+
+
+def _two_policy_dataset(length=50):
+    """Episodes of a = 1 (reward 1 per step) then of a = 0 (reward 0), recorded under their names."""
+    from torchrl_pcm.data import DatasetInfo
+
+    ones, zeros = _dataset(episodes=10, length=length, seed=1).data, _dataset(episodes=10, length=length, seed=2).data
+    ones["action"], zeros["action"] = torch.ones_like(ones["action"]), torch.zeros_like(zeros["action"])
+    zeros["episode"] = zeros["episode"] + 10
+    for td, pid in ((ones, 0), (zeros, 1)):
+        td["next", "reward"] = td["action"] ** 2
+        td["policy_id"] = torch.full((td.shape[0],), pid, dtype=torch.long)
+    return TrajectoryDataset(torch.cat([ones, zeros]), info=DatasetInfo(env_id="toy", policy_names=["ones", "zeros"]))
+
+
+def test_settings_are_selected_on_the_behaviour_policies_returns_in_the_data():
+    ds = _two_policy_dataset()
+    behaviour = {n: TensorDictModule(_Constant(a), in_keys=["observation"], out_keys=["action"])
+                 for n, a in (("ones", 1.0), ("zeros", 0.0))}
+    starved = FQESettings(**dict(SMALL, n_steps=2, learning_rate=1e-6))  # stays near its initial Q
+    good = FQESettings(**SMALL)
+    best, scores = select_fqe_settings(ds, behaviour, [starved, good], gamma=GAMMA, progress=False)
+    assert best is good
+    # scored against the hand-computed returns: sum_{t<50} 0.9^t for a = 1, and 0 for a = 0
+    ones_value = (1 - GAMMA ** 50) / (1 - GAMMA)
+    assert scores[1]["values"]["ones"] == pytest.approx(ones_value, rel=0.15)
+    assert abs(scores[1]["values"]["zeros"]) < 0.15 * ones_value
+    errors = [abs(scores[1]["values"][n] - v) for n, v in (("ones", ones_value), ("zeros", 0.0))]
+    assert scores[1]["absolute_error"] == pytest.approx(np.mean(errors) / ones_value, rel=1e-6)
+    assert scores[0]["absolute_error"] > 2 * scores[1]["absolute_error"]
+    assert [s["n_steps"] for s in scores] == [2, SMALL["n_steps"]]
+
+
+def test_settings_selection_rejects_what_it_cannot_score():
+    ds = _two_policy_dataset(length=5)
+    pi = TensorDictModule(_Constant(1.0), in_keys=["observation"], out_keys=["action"])
+    with pytest.raises(ValueError, match="at least 2 behaviour policies"):
+        select_fqe_settings(ds, {"ones": pi}, [FQESettings(**SMALL)])
+    with pytest.raises(ValueError, match=r"\['other'\] have no episodes in the dataset; its policies are \['ones', 'zeros'\]"):
+        select_fqe_settings(ds, {"ones": pi, "other": pi}, [FQESettings(**SMALL)])
+    with pytest.raises(ValueError, match="at least one FQESettings"):
+        select_fqe_settings(ds, {"ones": pi, "zeros": pi}, [])
+    with pytest.raises(ValueError, match="same policies"):
+        fqe_evaluate(ds, {"ones": pi}, initial_observations={"zeros": ds.initial_observations}, progress=False)

@@ -16,6 +16,8 @@ one target policy ``pi``, then estimates its value as the mean over the data's i
   never replaced by their mean.
 - :func:`fqe_evaluate` runs one FQE per target policy with a fixed budget and returns
   :class:`~torchrl_pcm.evaluation.ValueEstimate`\\ s like :func:`torchrl_pcm.evaluation.evaluate`.
+- :func:`select_fqe_settings` picks FQE's settings from data alone: the candidate whose
+  estimates of the behaviour policies' values come closest to those policies' returns in the data.
 
 d3rlpy is imported inside the functions: ``import torchrl_pcm`` works without it.
 """
@@ -26,7 +28,7 @@ import dataclasses
 import math
 import time
 import warnings
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 import torch
@@ -50,6 +52,7 @@ __all__ = [
     "fqe_evaluate",
     "possible_values",
     "require_d3rlpy",
+    "select_fqe_settings",
     "to_d3rlpy_dataset",
 ]
 
@@ -260,7 +263,8 @@ def fqe_evaluate(
         policies: ``{name: policy module}``.
         gamma: discount.
         settings: :class:`FQESettings`.
-        initial_observations: starts ``[E, obs_dim]``; default: the dataset's episode starts.
+        initial_observations: starts ``[E, obs_dim]``, or ``{name: starts}`` per policy; default:
+            the dataset's episode starts.
         progress: print one line per fitted policy.
         exploration_type: see :class:`PolicyAlgo`.
 
@@ -279,12 +283,15 @@ def fqe_evaluate(
     scale = _reward_scale(dataset, gamma, s.scale_rewards)
     buffer = to_d3rlpy_dataset(dataset, reward_scale=scale)
     starts = dataset.initial_observations if initial_observations is None else initial_observations
-    starts = torch.as_tensor(starts, dtype=torch.float32).numpy()
+    if isinstance(starts, Mapping) and set(starts) != set(policies):
+        raise ValueError(f"initial_observations per policy must name the same policies as policies: got "
+                         f"{sorted(starts)} for {sorted(policies)}")
     bounds = possible_values(dataset, gamma)
     out = {}
     for name, policy in policies.items():
         fitted = fit_fqe(dataset, policy, gamma, s, buffer=buffer, exploration_type=exploration_type)
-        values = fitted.value(starts, s.action_samples)
+        own = starts[name] if isinstance(starts, Mapping) else starts
+        values = fitted.value(torch.as_tensor(own, dtype=torch.float32).numpy(), s.action_samples)
         n = len(values)
         out[str(name)] = ValueEstimate.from_returns(str(name), values.tolist(), [math.nan] * n, [0] * n,
                                                     gamma, seed=s.seed)
@@ -294,3 +301,67 @@ def fqe_evaluate(
                   f"last TD loss {fitted.losses[-1] if fitted.losses else float('nan'):.4g})", flush=True)
     return out
 
+
+
+def select_fqe_settings(
+    dataset,
+    behaviour: Mapping,
+    candidates: Sequence[FQESettings],
+    gamma: float = DEFAULT_GAMMA,
+    progress: bool = True,
+) -> tuple[FQESettings, list[dict]]:
+    """The candidate settings whose FQE best recovers the behaviour policies' values in the data.
+
+    A behaviour policy's value is known without any target information: the mean discounted
+    return of its own episodes in ``dataset``. Each candidate fits one FQE per behaviour policy
+    (on all the data, as for a target) and estimates its value from that policy's own episode
+    starts; the candidate with the lowest normalised absolute error
+    (:func:`~torchrl_pcm.metrics.absolute_error` over the behaviour policies) wins,
+    the first one on ties. The targets' values are never looked at. A behaviour policy is
+    in-distribution for its own data, so this check catches a budget or learning rate that
+    propagates values badly, not every divergence on a target far from the data.
+
+    Args:
+        dataset: a :class:`~torchrl_pcm.data.TrajectoryDataset` recorded with policy names.
+        behaviour: ``{name: policy module}``, at least 2, each with episodes in ``dataset``
+            under that name.
+        candidates: the :class:`FQESettings` to choose from (at least one).
+        gamma: discount.
+        progress: print one line per candidate.
+
+    Returns:
+        ``(best, scores)``: the chosen settings and, per candidate in order, a dict of its
+        ``learning_rate``, ``target_update_interval``, ``n_steps``, ``absolute_error`` and
+        ``values`` (``{name: estimate}``).
+
+    Examples:
+        >>> grid = [FQESettings(n_steps=2500, learning_rate=lr) for lr in (3e-4, 1e-4)]
+        >>> best, scores = select_fqe_settings(dataset, behaviour, grid)  # doctest: +SKIP
+        >>> best.learning_rate, [round(s["absolute_error"], 3) for s in scores]  # doctest: +SKIP
+    """
+    from torchrl_pcm.evaluation.returns import behaviour_values
+    from torchrl_pcm.metrics import absolute_error
+
+    if not candidates:
+        raise ValueError("candidates must list at least one FQESettings")
+    if len(behaviour) < 2:
+        raise ValueError(f"need at least 2 behaviour policies to score FQE settings on, got {sorted(behaviour)}")
+    names = list(dataset.policy_names)
+    missing = sorted(set(behaviour) - set(names))
+    if missing:
+        raise ValueError(f"behaviour policies {missing} have no episodes in the dataset; its policies are {names}")
+    ids = dataset.episode_policy_ids
+    starts = {n: dataset.initial_observations[ids == names.index(n)] for n in behaviour}
+    in_data = behaviour_values(dataset, gamma)
+    scores = []
+    for settings in candidates:
+        est = fqe_evaluate(dataset, behaviour, gamma, settings, initial_observations=starts, progress=False)
+        values = {n: e.value for n, e in est.items()}
+        error = absolute_error([in_data[n] for n in behaviour], [values[n] for n in behaviour])
+        scores.append({"learning_rate": settings.learning_rate, "target_update_interval": settings.target_update_interval,
+                       "n_steps": settings.n_steps, "absolute_error": error, "values": values})
+        if progress:
+            print(f"FQE lr={settings.learning_rate:g} target_update_interval={settings.target_update_interval} "
+                  f"n_steps={settings.n_steps}: behaviour-value error {error:.3f}", flush=True)
+    best = min(range(len(candidates)), key=lambda i: scores[i]["absolute_error"])
+    return candidates[best], scores

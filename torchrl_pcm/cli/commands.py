@@ -371,7 +371,7 @@ def cmd_benchmark(args) -> None:
         true_value_episodes=args.true_value_episodes, seeds=args.seeds, methods=args.methods,
         max_updates=args.max_updates, max_time_s=args.max_time_s, action_weight=args.action_weight,
         num_rollouts=args.num_rollouts, eval_max_steps=args.eval_max_steps, gamma=args.gamma,
-        fqe_steps=args.fqe_steps, ensemble_size=args.ensemble_size, bootstrap=args.bootstrap,
+        fqe_steps=args.fqe_steps, fqe_grid=args.fqe_grid, ensemble_size=args.ensemble_size, bootstrap=args.bootstrap,
         member_sampling=args.member_sampling,
         selection_metric=args.selection_metric, batch_composition=args.batch_composition,
         lr_schedule=args.lr_schedule, rollout_steps=args.rollout_steps, rollout_stride=args.rollout_stride,

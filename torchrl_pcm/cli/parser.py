@@ -46,6 +46,17 @@ def _positive_int(text: str, least: int = 1) -> int:
     return value
 
 
+def _fqe_candidate(text: str) -> tuple[float, int]:
+    lr, sep, interval = text.partition(":")
+    try:
+        candidate = float(lr), int(interval)
+    except ValueError:
+        candidate = None
+    if not sep or candidate is None or not candidate[0] > 0 or candidate[1] < 1:
+        raise argparse.ArgumentTypeError(f"expected LEARNING_RATE:TARGET_UPDATE_INTERVAL such as 3e-4:5, got {text!r}")
+    return candidate
+
+
 def _count(text: str) -> int:
     return _positive_int(text, least=0)
 
@@ -173,6 +184,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="steps per imagined rollout and per true-value episode (default: --max-steps)")
     p.add_argument("--gamma", type=_discount, default=None, help=f"discount (default {DEFAULT_GAMMA})")
     p.add_argument("--fqe-steps", type=_positive_int, default=None, help="FQE gradient steps per target")
+    p.add_argument("--fqe-grid", type=_fqe_candidate, nargs="+", default=None, metavar="LR:INTERVAL",
+                   help="FQE settings (learning rate:target update interval) to choose from per seed, by "
+                        "the error on the behaviour policies' values in the data, e.g. 3e-4:5 1e-4:5 3e-4:20")
     p.add_argument("--ensemble-size", type=_positive_int, default=None,
                    help="PCM and PAM as ensembles of this many members (adds interval coverage to the report)")
     p.add_argument("--bootstrap", action="store_true", default=None,

@@ -2,13 +2,14 @@
 
 from torchrl_pcm.evaluation.ope import evaluate, rollout_returns, starting_observations
 from torchrl_pcm.evaluation.results import ValueEstimate
-from torchrl_pcm.evaluation.returns import discounted_return
+from torchrl_pcm.evaluation.returns import behaviour_values, discounted_return
 from torchrl_pcm.evaluation.selection import SelectionResult, select
 from torchrl_pcm.evaluation.true_value import true_value
 
 __all__ = [
     "SelectionResult",
     "ValueEstimate",
+    "behaviour_values",
     "discounted_return",
     "evaluate",
     "rollout_returns",

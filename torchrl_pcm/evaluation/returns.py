@@ -1,10 +1,12 @@
-"""The one implementation of a (discounted) return, used by OPE, ground truth and benchmarks."""
+"""The one implementation of a (discounted) return, used by OPE, ground truth and benchmarks, and
+the behaviour policies' values it gives on a dataset."""
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
-__all__ = ["discounted_return"]
+__all__ = ["behaviour_values", "discounted_return"]
 
 
 def discounted_return(
@@ -40,3 +42,25 @@ def discounted_return(
     masked = torch.where(mask, reward, torch.zeros_like(reward))
     discount = torch.as_tensor(float(gamma), dtype=torch.float64) ** steps
     return (masked * discount).sum(-1), masked.sum(-1), mask.sum(-1)
+
+
+def behaviour_values(dataset, gamma: float) -> dict[str, float]:
+    """Per behaviour policy, the mean discounted return of its episodes in the data
+    (a check of the value scale that needs no target information).
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from torchrl_pcm.data import DatasetInfo, TrajectoryDataset
+        >>> td = TensorDict({"observation": torch.zeros(3, 1), "action": torch.zeros(3, 1),
+        ...     "next": {"observation": torch.zeros(3, 1), "reward": torch.ones(3, 1),
+        ...              "done": torch.tensor([False, True, True])}}, [3])
+        >>> behaviour_values(TrajectoryDataset(td, info=DatasetInfo(env_id="x", policy_names=["pi"])), 0.5)
+        {'pi': 1.25}
+    """
+    padded = dataset.padded  # zeros after each episode's end
+    disc = discounted_return(padded.get(("next", "reward")).squeeze(-1), gamma)[0]
+    out: dict[str, list[float]] = {}
+    for value, pid in zip(disc.tolist(), dataset.episode_policy_ids.tolist()):
+        name = dataset.policy_names[pid] if pid < len(dataset.policy_names) else str(pid)
+        out.setdefault(name, []).append(value)
+    return {k: float(np.mean(v)) for k, v in out.items()}
