@@ -157,10 +157,11 @@ def test_a_bad_fqe_candidate_is_a_one_line_error(captured, capsys, bad):
     assert not captured
 
 
-def test_fqe_in_a_tiny_run_records_its_cpu_time(tmp_path):
+@pytest.mark.parametrize("grid", [(), ((1e-3, 2),)])
+def test_fqe_in_a_tiny_run_records_its_cpu_time(tmp_path, grid):
     pytest.importorskip("d3rlpy", reason="d3rlpy not installed (extra 'fqe')")
     c = preset("hopper-builtin", episodes_per_policy=1, max_steps=15, true_value_episodes=2,
-               seeds=(0,), methods=("FQE",), fqe_steps=3, out_dir=str(tmp_path / "run"))
+               seeds=(0,), methods=("FQE",), fqe_steps=3, fqe_grid=grid, out_dir=str(tmp_path / "run"))
     res = run_benchmark(c)
     saved = json.loads((tmp_path / "run" / "results.json").read_text())
     fits = saved["training"]["FQE"]["0"]
@@ -168,7 +169,9 @@ def test_fqe_in_a_tiny_run_records_its_cpu_time(tmp_path):
     assert fits["steps"] == 3 and fits["train_cpu_s"] > 0 and fits["train_s"] > 0
     assert set(saved["estimates"]["FQE"]["0"]) == set(saved["true_values"])
     assert len(res["summary"]["FQE"]["absolute_error"]["per_seed"]) == 1
-    assert (fits["learning_rate"], fits["target_update_interval"]) == (c.fqe_lr, c.fqe_target_update_interval)
+    # one candidate (or none: the fqe_lr and fqe_target_update_interval fields) is used as given
+    assert (fits["learning_rate"], fits["target_update_interval"]) == (grid or [(c.fqe_lr, c.fqe_target_update_interval)])[0]
+    assert "selection" not in fits
 
 
 def test_fqe_settings_chosen_per_seed_on_the_behaviour_policies(tmp_path):
@@ -190,8 +193,9 @@ def test_fqe_settings_chosen_per_seed_on_the_behaviour_policies(tmp_path):
 
 def test_fqe_grid_needs_behaviour_policies_and_valid_candidates():
     with pytest.raises(ValueError, match="has no behaviour policies to score"):
-        preset("hopper-replay", fqe_grid=((3e-4, 5),))
-    preset("hopper-replay", fqe_grid=((3e-4, 5),), methods=("PCM", "PAM"))  # no FQE: nothing to score
+        preset("hopper-replay", fqe_grid=((3e-4, 5), (1e-4, 5)))
+    preset("hopper-replay", fqe_grid=((3e-4, 5), (1e-4, 5)), methods=("PCM", "PAM"))  # no FQE: nothing to score
+    preset("hopper-replay", fqe_grid=((1e-4, 5),))  # one candidate: used as given, nothing to choose
     with pytest.raises(ValueError, match="learning_rate must be > 0"):
         preset("hopper-zoo", fqe_grid=((0.0, 5),))
 

@@ -102,7 +102,8 @@ class BenchmarkConfig:
         fqe_grid: ``((learning_rate, target_update_interval), ...)`` to choose FQE's settings
             from, per seed, by how well each recovers the behaviour policies' values in the data
             (:func:`~torchrl_pcm.baselines.fqe.select_fqe_settings`; needs behaviour policies, not a
-            ``replay:`` run); ``()``: ``fqe_lr`` and ``fqe_target_update_interval`` as given.
+            ``replay:`` run); one candidate is used as given; ``()``: ``fqe_lr`` and
+            ``fqe_target_update_interval``.
         out_dir: output directory; ``reuse_dir``: a previous run whose dataset and true values
             are reused when their settings match (saves recollecting for ablations).
         progress: progress bars.
@@ -180,7 +181,7 @@ class BenchmarkConfig:
         self.fqe_grid = tuple((float(lr), int(interval)) for lr, interval in self.fqe_grid)
         for lr, interval in self.fqe_grid:  # a bad candidate fails here, before any work
             FQESettings(learning_rate=lr, target_update_interval=interval)
-        if self.fqe_grid and "FQE" in self.methods and is_replay_spec(self.behaviour[0]):
+        if len(self.fqe_grid) > 1 and "FQE" in self.methods and is_replay_spec(self.behaviour[0]):
             raise ValueError("fqe_grid scores FQE's settings on the behaviour policies' values, and a "
                              f"training-run dataset ({self.behaviour[0]}) has no behaviour policies to score")
         self.training_config("PCM", seed=0)  # bad training settings fail here, before any work
@@ -242,10 +243,10 @@ def _fqe(c: BenchmarkConfig, dataset, targets: dict, behaviour: dict, seed: int)
         return FQESettings(n_steps=c.fqe_steps, batch_size=c.fqe_batch_size, learning_rate=lr,
                            target_update_interval=interval, hidden_units=c.fqe_hidden, seed=seed)
 
-    chosen, info = settings(c.fqe_lr, c.fqe_target_update_interval), {"steps": c.fqe_steps}
-    if c.fqe_grid:
-        chosen, info["selection"] = select_fqe_settings(dataset, behaviour, [settings(*g) for g in c.fqe_grid],
-                                                        c.gamma, progress=c.progress)
+    grid = [settings(*g) for g in c.fqe_grid] or [settings(c.fqe_lr, c.fqe_target_update_interval)]
+    chosen, info = grid[0], {"steps": c.fqe_steps}
+    if len(grid) > 1:
+        chosen, info["selection"] = select_fqe_settings(dataset, behaviour, grid, c.gamma, progress=c.progress)
     info.update(learning_rate=chosen.learning_rate, target_update_interval=chosen.target_update_interval)
     return fqe_evaluate(dataset, targets, gamma=c.gamma, settings=chosen, progress=False), info
 
