@@ -1,4 +1,5 @@
-"""What the scripts that read finished benchmark runs share: the table cell and the ``--data`` rule."""
+"""What the scripts that read finished benchmark runs share: the table cell, the ``--data`` rule and
+how a figure is saved."""
 
 from __future__ import annotations
 
@@ -23,3 +24,11 @@ def data_folders(parser, runs: list[Path], data: list[Path] | None) -> list[Path
     if len(data) not in (1, len(runs)):
         parser.error(f"--data takes one folder or one per run ({len(runs)}), got {len(data)}")
     return data * len(runs) if len(data) == 1 else data
+
+
+def save_figure(fig, path: Path, dpi: int = 110) -> None:
+    """Lay out ``fig``, write it to ``path`` (making its folder) and say where."""
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi)
+    print(f"plot: {path}")

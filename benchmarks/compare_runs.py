@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks._tables import cell, sd
+from benchmarks._tables import cell, save_figure, sd
 
 
 def _fqe_budget(fits: list[dict]) -> str:
@@ -77,10 +77,7 @@ def plot(records: list[dict], path: Path) -> None:
         ax.scatter(r["cpu_s"], r["error"], marker=marker, color=f"C{i}", s=12, alpha=0.5)
     ax.set(xlabel="training CPU-s per model", ylabel="normalised abs. error (targets)", ylim=(0, None))
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    print(f"plot: {path}")
+    save_figure(fig, path)
 
 
 def main() -> None:

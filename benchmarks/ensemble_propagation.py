@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from benchmarks._tables import cell, data_folders
+from benchmarks._tables import cell, data_folders, save_figure
 from torchrl_pcm.benchmark import make_policies
 from torchrl_pcm.data import TrajectoryDataset
 from torchrl_pcm.data.replay_run import is_replay_spec
@@ -196,10 +196,7 @@ def plot(runs: dict[Path, dict], path: Path) -> None:
                       fontsize=8, rotation=30, ha="right")
         ax.set(title=title, ylabel="normalised abs. error")
     axes[0].legend(title="member_sampling", fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    print(f"plot: {path}")
+    save_figure(fig, path)
 
 
 def main():

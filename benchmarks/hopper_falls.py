@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from benchmarks._tables import cell, sd
+from benchmarks._tables import cell, save_figure, sd
 from torchrl_pcm.benchmark import CPU_MODEL, make_policies
 from torchrl_pcm.data import TrajectoryDataset
 from torchrl_pcm.envs import termination_fn
@@ -133,10 +133,7 @@ def compare(folders: list[Path], plot: Path | None) -> None:
     axes[2].set_xticks(np.arange(len(targets)), targets, rotation=35, ha="right", fontsize=8)
     axes[2].set(ylabel="imagined / real episode length", title="episode lengths (rule, mean predictions)")
     axes[0].legend(fontsize=8)
-    fig.tight_layout()
-    plot.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(plot, dpi=110)
-    print(f"plot: {plot}")
+    save_figure(fig, plot)
 
 
 def main():

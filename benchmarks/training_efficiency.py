@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from benchmarks._tables import cell, sd
+from benchmarks._tables import cell, save_figure, sd
 from torchrl_pcm.benchmark import CPU_MODEL, make_policies
 from torchrl_pcm.data import TrajectoryDataset
 from torchrl_pcm.evaluation import evaluate
@@ -236,8 +236,8 @@ def report(args) -> None:
     _time_to_reach(groups, args.reference)
     if args.budgets:
         _at_equal_cpu(groups, args.budgets)
+    print()
     _plot(groups, args.out / "efficiency.png")
-    print(f"\nplot: {args.out / 'efficiency.png'}")
 
 
 def _time_to_reach(groups: dict, reference: str) -> None:
@@ -307,8 +307,7 @@ def _plot(groups: dict, path: Path) -> None:
     for ax in (ax1, ax2):
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    save_figure(fig, path, dpi=120)
 
 
 def main():
