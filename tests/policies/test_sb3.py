@@ -28,10 +28,17 @@ def _train(algo_cls, env, **kw):
 
 @pytest.fixture(scope="module")
 def saved(tmp_path_factory):
+    d = tmp_path_factory.mktemp("sb3")
+    with pytest.MonkeyPatch.context() as mp:
+        # learn() opens a logger folder, by default a new /tmp/SB3-<time> per model left behind
+        mp.setenv("SB3_LOGDIR", str(d / "logs"))
+        return _train_and_save(d)
+
+
+def _train_and_save(d):
     from sb3_contrib import ARS, TQC, TRPO
     from stable_baselines3 import A2C, DDPG, PPO, SAC, TD3
 
-    d = tmp_path_factory.mktemp("sb3")
     out = {}
     out["PPO"] = _train(PPO, "Pendulum-v1", n_steps=64, batch_size=32, n_epochs=1)
     out["SAC"] = _train(SAC, "Pendulum-v1", learning_starts=16, batch_size=16)
