@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from torchrl_pcm._deprecation import renamed_kwargs
-from torchrl_pcm.baselines.fqe import FQESettings
+from torchrl_pcm.baselines.fqe import FQESettings, fqe_evaluate, select_fqe_settings
 from torchrl_pcm.benchmark_presets import CPU_MODEL as CPU_MODEL
 from torchrl_pcm.benchmark_presets import PRESETS as PRESETS
 from torchrl_pcm.benchmark_presets import make_policies as make_policies
@@ -237,8 +237,6 @@ def _estimate(c: BenchmarkConfig, model, targets: dict, seed: int, dataset) -> d
 
 def _fqe(c: BenchmarkConfig, dataset, targets: dict, behaviour: dict, seed: int) -> tuple[dict, dict]:
     """FQE's estimates of the targets, and what the fit used (with its settings' selection)."""
-    from torchrl_pcm.baselines.fqe import fqe_evaluate, select_fqe_settings
-
     def settings(lr, interval):
         return FQESettings(n_steps=c.fqe_steps, batch_size=c.fqe_batch_size, learning_rate=lr,
                            target_update_interval=interval, hidden_units=c.fqe_hidden, seed=seed)

@@ -237,3 +237,22 @@ def test_settings_selection_rejects_what_it_cannot_score():
         select_fqe_settings(ds, {"ones": pi, "zeros": pi}, [])
     with pytest.raises(ValueError, match="same policies"):
         fqe_evaluate(ds, {"ones": pi}, initial_observations={"zeros": ds.initial_observations}, progress=False)
+
+
+class _Coin(nn.Module):
+    """a = 0 or 1 at random: Q(s, 1) - Q(s, 0) = 1 under r = a^2, so the drawn actions move the value."""
+
+    def forward(self, obs):
+        return torch.randint(0, 2, (*obs.shape[:-1], 1)).float()
+
+
+def test_an_estimate_does_not_depend_on_the_policies_beside_it():
+    ds = _dataset(reward="action_sq", episodes=6, length=20)
+    coin = TensorDictModule(_Coin(), in_keys=["observation"], out_keys=["action"])
+    settings = FQESettings(**dict(SMALL, n_steps=50, action_samples=3))
+    alone = fqe_evaluate(ds, {"coin": coin}, gamma=GAMMA, settings=settings, progress=False)
+    after = fqe_evaluate(ds, {"first": coin, "coin": coin}, gamma=GAMMA, settings=settings, progress=False)
+    assert after["coin"].value == alone["coin"].value
+    torch.manual_seed(123)  # nor on the global random state it starts from
+    again = fqe_evaluate(ds, {"coin": coin}, gamma=GAMMA, settings=settings, progress=False)
+    assert again["coin"].value == alone["coin"].value

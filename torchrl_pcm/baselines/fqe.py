@@ -41,7 +41,9 @@ from torchrl_pcm.baselines.d3rlpy_adapter import (
     to_d3rlpy_dataset,
 )
 from torchrl_pcm.evaluation.results import ValueEstimate
+from torchrl_pcm.evaluation.returns import behaviour_values
 from torchrl_pcm.keys import DEFAULT_GAMMA
+from torchrl_pcm.metrics import absolute_error
 
 __all__ = [
     "FQESettings",
@@ -291,7 +293,9 @@ def fqe_evaluate(
     for name, policy in policies.items():
         fitted = fit_fqe(dataset, policy, gamma, s, buffer=buffer, exploration_type=exploration_type)
         own = starts[name] if isinstance(starts, Mapping) else starts
-        values = fitted.value(torch.as_tensor(own, dtype=torch.float32).numpy(), s.action_samples)
+        with torch.random.fork_rng():  # the actions drawn for the value, like the fit, are this policy's own:
+            torch.manual_seed(s.seed)  # its estimate is the same alone, in another order or another company
+            values = fitted.value(torch.as_tensor(own, dtype=torch.float32).numpy(), s.action_samples)
         n = len(values)
         out[str(name)] = ValueEstimate.from_returns(str(name), values.tolist(), [math.nan] * n, [0] * n,
                                                     gamma, seed=s.seed)
@@ -300,7 +304,6 @@ def fqe_evaluate(
             print(f"FQE {name}: {out[str(name)].value:.2f} ({fitted.steps} steps, {fitted.time_s:.0f} s, "
                   f"last TD loss {fitted.losses[-1] if fitted.losses else float('nan'):.4g})", flush=True)
     return out
-
 
 
 def select_fqe_settings(
@@ -339,9 +342,6 @@ def select_fqe_settings(
         >>> best, scores = select_fqe_settings(dataset, behaviour, grid)  # doctest: +SKIP
         >>> best.learning_rate, [round(s["absolute_error"], 3) for s in scores]  # doctest: +SKIP
     """
-    from torchrl_pcm.evaluation.returns import behaviour_values
-    from torchrl_pcm.metrics import absolute_error
-
     if not candidates:
         raise ValueError("candidates must list at least one FQESettings")
     if len(behaviour) < 2:
