@@ -26,6 +26,13 @@ def data_folders(parser, runs: list[Path], data: list[Path] | None) -> list[Path
     return data * len(runs) if len(data) == 1 else data
 
 
+def fqe_setting(fits: dict, config: dict) -> tuple[float, int]:
+    """The (learning rate, target update interval) of one seed's FQE fits in a ``results.json``
+    (``training.FQE.SEED``; runs made before the benchmark recorded them: the ``config``'s)."""
+    return (float(fits.get("learning_rate", config["fqe_lr"])),
+            int(fits.get("target_update_interval", config["fqe_target_update_interval"])))
+
+
 def save_figure(fig, path: Path, dpi: int = 110) -> None:
     """Lay out ``fig``, write it to ``path`` (making its folder) and say where."""
     fig.tight_layout()

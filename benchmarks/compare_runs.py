@@ -21,15 +21,14 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks._tables import cell, save_figure, sd
+from benchmarks._tables import cell, fqe_setting, save_figure, sd
 
 
-def _fqe_budget(fits: list[dict]) -> str:
-    """FQE's steps per target and, when ``--fqe-grid`` chose them, each seed's lr:interval."""
-    if "selection" not in fits[0]:
-        return f"{fits[0]['steps']} steps"
-    chosen = ", ".join(f"{f['learning_rate']:g}:{f['target_update_interval']}" for f in fits)
-    return f"{fits[0]['steps']} steps, chosen {chosen}"
+def _fqe_budget(fits: list[dict], config: dict) -> str:
+    """FQE's steps per target and its lr:interval, each seed's when ``--fqe-grid`` chose them."""
+    settings = [fqe_setting(f, config) for f in (fits if "selection" in fits[0] else fits[:1])]
+    shown = ", ".join(f"{lr:g}:{interval}" for lr, interval in settings)
+    return f"{fits[0]['steps']} steps, {'chosen ' if 'selection' in fits[0] else ''}{shown}"
 
 
 def rows(run: Path) -> list[dict]:
@@ -47,7 +46,7 @@ def rows(run: Path) -> list[dict]:
         fqe = kind == "FQE"  # no model: fitted steps per target, no holdout, no imagined episodes
         out.append({
             "run": run.name, "method": kind, "targets": sorted(truth),
-            "updates": _fqe_budget([by_seed[s] for s in seeds]) if fqe else by_seed[seeds[0]]["updates"],
+            "updates": _fqe_budget([by_seed[s] for s in seeds], results["config"]) if fqe else by_seed[seeds[0]]["updates"],
             "cpu_s": [by_seed[s]["train_cpu_s"] for s in seeds], "wall_s": [by_seed[s]["train_s"] for s in seeds],
             "holdout": None if fqe else [by_seed[s]["holdout_mse"] for s in seeds],
             "error": summary["absolute_error"]["per_seed"], "spearman": summary["rank_correlation"]["per_seed"],
