@@ -256,3 +256,16 @@ def test_an_estimate_does_not_depend_on_the_policies_beside_it():
     torch.manual_seed(123)  # nor on the global random state it starts from
     again = fqe_evaluate(ds, {"coin": coin}, gamma=GAMMA, settings=settings, progress=False)
     assert again["coin"].value == alone["coin"].value
+
+
+def test_a_candidates_score_does_not_depend_on_its_place_in_the_grid():
+    # the behaviour policies carry their own seeded noise (as the zoo's perturbations do): every
+    # candidate's fits must see it from its seed, not where the previous candidate left it
+    from torchrl_pcm.policies import GaussianNoise
+
+    ds = _two_policy_dataset(length=10)
+    behaviour = {n: GaussianNoise(TensorDictModule(_Constant(a), in_keys=["observation"], out_keys=["action"]),
+                                  sigma=0.5, low=-1.0, high=1.0, seed=3) for n, a in (("ones", 1.0), ("zeros", 0.0))}
+    settings = FQESettings(**dict(SMALL, n_steps=30, action_samples=2))
+    _, scores = select_fqe_settings(ds, behaviour, [settings, settings], gamma=GAMMA, progress=False)
+    assert scores[0]["values"] == scores[1]["values"]

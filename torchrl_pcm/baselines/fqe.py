@@ -44,6 +44,7 @@ from torchrl_pcm.evaluation.results import ValueEstimate
 from torchrl_pcm.evaluation.returns import behaviour_values
 from torchrl_pcm.keys import DEFAULT_GAMMA
 from torchrl_pcm.metrics import absolute_error
+from torchrl_pcm.policies.perturbations import reset_policy_rng
 
 __all__ = [
     "FQESettings",
@@ -206,6 +207,9 @@ def fit_fqe(dataset, policy, gamma: float = DEFAULT_GAMMA, settings: FQESettings
     from tqdm.auto import tqdm
 
     s = settings or FQESettings()
+    # as collect, true_value and evaluate do: the policy's own random streams start from their
+    # seeds, so a fit does not depend on what the policy was used for before (another fit)
+    reset_policy_rng(policy)
     scale = _reward_scale(dataset, gamma, s.scale_rewards)
     if buffer is None:
         buffer = to_d3rlpy_dataset(dataset, reward_scale=scale)
