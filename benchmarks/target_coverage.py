@@ -1,6 +1,7 @@
 """Does a benchmark's data cover its targets? Real target states outside the data, and the data's best return.
 
     PYTHONPATH=. python benchmarks/target_coverage.py /tmp/rep/hopper-pcm-8000 /tmp/rep/halfcheetah-pcm-8000
+    PYTHONPATH=. python benchmarks/target_coverage.py /tmp/cal/hc-sac --plot docs/img/coverage-halfcheetah-sac.png
 
 For each finished ``torchrl-pcm benchmark`` run: the behaviour data's best discounted episode
 return against each target's true value, and the share of the target's real states (a few
@@ -10,7 +11,9 @@ span) in at least one dimension. A model cannot imagine such a state: a target t
 is valued from the data's edge. ``--margins M ...`` then rolls the run's saved models out
 again with those clamp margins (``PCMEnv(obs_margin=M)``), the same OPE otherwise: if the error
 falls as the range widens, the clamp binds. The true values only describe; nothing is chosen
-on them (the benchmark's default margin is not changed by this).
+on them (the benchmark's default margin is not changed by this). ``--plot PATH`` draws, per
+run, every data episode's discounted return in the data's order (for a training run's data:
+the run's progress) against the targets' true values.
 """
 
 from __future__ import annotations
@@ -21,11 +24,11 @@ from pathlib import Path
 
 import torch
 
-from benchmarks._tables import cell, data_folders
+from benchmarks._tables import cell, data_folders, save_figure
 from torchrl_pcm.benchmark import make_policies
 from torchrl_pcm.data import TrajectoryDataset, collect
 from torchrl_pcm.envs import PCMEnv
-from torchrl_pcm.evaluation import behaviour_values, evaluate
+from torchrl_pcm.evaluation import behaviour_values, discounted_return, evaluate
 from torchrl_pcm.metrics import absolute_error
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
@@ -77,6 +80,24 @@ def margins(run: Path, results: dict, data, policies: dict, obs_margins: list[fl
         print(f"| {kind} | " + " | ".join(cells) + " |")
 
 
+def plot_returns(found: list, path: Path) -> None:
+    """One panel per run: each data episode's discounted return in data order, the targets' true values as lines."""
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(found), figsize=(5.5 * len(found), 3.6), squeeze=False)
+    for ax, (run, (results, data, _)) in zip(axes[0], found):
+        gamma = results["config"]["gamma"]
+        rewards = data.padded.get(("next", "reward")).squeeze(-1)
+        returns = discounted_return(rewards, gamma)[0]
+        ax.plot(returns.numpy(), ".", ms=3, color="0.3", label="data episodes")
+        for i, (name, truth) in enumerate(results["true_values"].items()):
+            ax.axhline(truth["value"], lw=1, color=f"C{i}", label=name)
+        ax.set(title=f"{run.name}: {data.num_episodes} episodes", xlabel="episode, in the data's order",
+               ylabel=f"discounted return (gamma {gamma})")
+    axes[0][-1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5))
+    save_figure(fig, path)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("runs", type=Path, nargs="+", help="finished benchmark --out folders (with data/)")
@@ -85,12 +106,16 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=2, help="real episodes per target")
     parser.add_argument("--margins", type=float, nargs="*", default=[],
                         help="clamp margins to re-evaluate the run's saved models with (e.g. 0.1 0.5 2)")
+    parser.add_argument("--plot", type=Path, help="write the data's returns against the targets' values here")
     args = parser.parse_args()
     torch.set_num_threads(1)
+    found = []
     for run, folder in zip(args.runs, data_folders(parser, args.runs, args.data)):
-        found = coverage(run, folder, args.episodes)
+        found.append((run, coverage(run, folder, args.episodes)))
         if args.margins:
-            margins(run, *found, args.margins)
+            margins(run, *found[-1][1], args.margins)
+    if args.plot:
+        plot_returns(found, args.plot)
 
 
 if __name__ == "__main__":

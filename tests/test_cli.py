@@ -88,6 +88,23 @@ def test_collect_replay_writes_a_loadable_dataset(tmp_path, capsys):
     assert "--overwrite" in capsys.readouterr().err
     assert main(args + ["--overwrite", "--top", "3"]) == 2  # top > directions: one line
     assert "top <= directions" in capsys.readouterr().err
+    assert main(args + ["--overwrite", "--hidden", "8"]) == 2  # a SAC setting on an ARS run
+    assert "--hidden: SAC settings, not used by --algorithm ars" in capsys.readouterr().err
+
+
+def test_collect_replay_records_a_sac_run(tmp_path, capsys):
+    from torchrl_pcm.data import TrajectoryDataset
+
+    out = tmp_path / "sac"
+    args = ["collect-replay", "--env", "Pendulum-v1", "--algorithm", "sac", "--steps", "2000", "--random-steps", "1000",
+            "--hidden", "8", "--max-steps", "400", "--out", str(out), "--quiet"]
+    assert main(args) == 0
+    assert "(10 policies) saved to" in capsys.readouterr().out  # Pendulum-v1's own limit: 200 steps
+    ds = TrajectoryDataset.load(out)
+    assert ds.info.extra["algorithm"] == "SAC" and ds.info.extra["settings"]["hidden"] == 8
+    assert len(ds) == 2000 and ds.info.extra["start_step"] == list(range(0, 2000, 200))
+    assert main(args + ["--overwrite", "--iterations", "3"]) == 2
+    assert "--iterations: ARS settings, not used by --algorithm sac" in capsys.readouterr().err
 
 
 def test_train_resume_continues_the_run(dataset_dir, tmp_path):

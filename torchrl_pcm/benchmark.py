@@ -63,9 +63,10 @@ class BenchmarkConfig:
     Args:
         env_id: gymnasium task.
         behaviour: policy specs that collect the dataset, or one training-run spec
-            ``replay:ars[,KEY=VALUE...]`` alone (:func:`~torchrl_pcm.data.replay_run.parse_replay_spec`):
-            the dataset is then every rollout of an ARS run on ``env_id``
-            (:func:`~torchrl_pcm.data.replay_run.collect_training_run` with seed ``data_seed``
+            ``replay:ars[,KEY=VALUE...]`` or ``replay:sac[,KEY=VALUE...]`` alone
+            (:func:`~torchrl_pcm.data.replay_run.parse_replay_spec`): the dataset is then every
+            transition of an ARS or SAC run on ``env_id``
+            (:func:`~torchrl_pcm.data.replay_run.record_training_run` with seed ``data_seed``
             and step limit ``max_steps``; ``episodes_per_policy`` is not used), like D4RL's
             medium-replay sets.
         targets: held-out policy specs to evaluate (none may also be a behaviour policy).

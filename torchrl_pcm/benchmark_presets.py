@@ -76,6 +76,12 @@ PRESETS: dict[str, dict] = {
         env_id="HalfCheetah-v5", policy_dir="{zoo}/HalfCheetah-v5",
         behaviour=("replay:ars,iterations=40,record_every=2",), targets=_HALFCHEETAH_ZOO_TARGETS,
     ),
+    # D4RL's own recipe: a SAC run's replay buffer (150k transitions, 150 episodes; about 35
+    # minutes on one core), whose later policies run faster than linear ARS policies get to
+    "halfcheetah-sac-replay": dict(
+        env_id="HalfCheetah-v5", policy_dir="{zoo}/HalfCheetah-v5",
+        behaviour=("replay:sac,steps=150000",), targets=_HALFCHEETAH_ZOO_TARGETS,
+    ),
 }
 
 
@@ -94,7 +100,9 @@ def preset(name: str, **overrides) -> BenchmarkConfig:
     policies (``ppo``, ``a2c_best``) and unseen perturbations. ``hopper-replay`` /
     ``halfcheetah-replay``: the zoo presets' targets, with data like D4RL's medium-replay sets:
     every rollout of one ARS training run (behaviour spec ``replay:ars,...``, see
-    :func:`~torchrl_pcm.data.replay_run.collect_training_run`).
+    :func:`~torchrl_pcm.data.replay_run.collect_training_run`). ``halfcheetah-sac-replay``: the
+    same targets, with the replay buffer of a 150k-step SAC run (``replay:sac,...``, see
+    :func:`~torchrl_pcm.data.sac_run.collect_sac_run`).
 
     Examples:
         >>> preset("hopper-builtin").targets[0]

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from torchrl_pcm.data import TrajectoryDataset, collect
-from torchrl_pcm.data.replay_run import collect_training_run, is_replay_spec, parse_replay_spec
+from torchrl_pcm.data.replay_run import is_replay_spec, parse_replay_spec, record_training_run
 from torchrl_pcm.evaluation.results import ValueEstimate
 from torchrl_pcm.evaluation.true_value import true_value
 from torchrl_pcm.reporting import write_json
@@ -53,7 +53,7 @@ def load_or_collect(c: BenchmarkConfig, out: Path, behaviour: dict, log) -> Traj
             log(f"reusing dataset from {base / 'data'}")
             return TrajectoryDataset.load(base / "data")
     if run:
-        data = collect_training_run(c.env_id, **run, seed=c.data_seed, max_steps=c.max_steps, progress=c.progress)
+        data = record_training_run(c.env_id, run, seed=c.data_seed, max_steps=c.max_steps, progress=c.progress)
     else:
         data = collect(c.env_id, behaviour, num_episodes=c.episodes_per_policy, max_steps=c.max_steps,
                        seed=c.data_seed, progress=c.progress)

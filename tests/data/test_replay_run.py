@@ -147,8 +147,8 @@ def test_replay_specs_parse_and_errors_name_the_problem():
     full = parse_replay_spec("replay:ars,iterations=7,noise=0.1", "Hopper-v5")
     assert full == {"iterations": 7, "record_every": 1, "directions": 8, "top": 4, "step_size": 0.01,
                     "noise": 0.1, "alive_bonus": 1.0}
-    with pytest.raises(ValueError, match="unknown algorithm 'sac'"):
-        parse_replay_spec("replay:sac")
+    with pytest.raises(ValueError, match="unknown algorithm 'td3'"):
+        parse_replay_spec("replay:td3")
     with pytest.raises(ValueError, match="'iters=3'"):
         parse_replay_spec("replay:ars,iters=3")
     with pytest.raises(ValueError, match="iterations must be a int, got 'x'"):

@@ -143,15 +143,23 @@ def cmd_collect(args) -> None:
     print(f"{dataset!r} saved to {out}")
 
 
+_RUN_FLAGS = {"ars": ("iterations", "directions", "top", "step_size", "noise", "alive_bonus", "record_every"),
+              "sac": ("steps", "random_steps", "hidden")}
+
+
 def cmd_collect_replay(args) -> None:
     from torchrl_pcm.data import TrajectoryDataset
-    from torchrl_pcm.data.replay_run import collect_training_run
+    from torchrl_pcm.data.replay_run import record_training_run
 
+    other = next(a for a in _RUN_FLAGS if a != args.algorithm)
+    misplaced = [f"--{k.replace('_', '-')}" for k in _RUN_FLAGS[other] if getattr(args, k) is not None]
+    if misplaced:
+        raise ValueError(f"{', '.join(misplaced)}: {other.upper()} settings, not used by --algorithm {args.algorithm}")
     _check_output_dir(args.out, "--out", args.overwrite)
-    data = collect_training_run(args.env, iterations=args.iterations, directions=args.directions, seed=args.seed,
-                                max_steps=args.max_steps, record_every=args.record_every, top=args.top,
-                                step_size=args.step_size, noise=args.noise, alive_bonus=args.alive_bonus,
-                                progress=not args.quiet)
+    run = {k: getattr(args, k) for k in _RUN_FLAGS[args.algorithm] if getattr(args, k) is not None}
+    if args.algorithm == "sac":
+        run["algorithm"] = "sac"
+    data = record_training_run(args.env, run, seed=args.seed, max_steps=args.max_steps, progress=not args.quiet)
     dataset = TrajectoryDataset(data)
     out = dataset.save(args.out, overwrite=args.overwrite)
     print(f"{dataset!r} ({len(dataset.policy_names)} policies) saved to {out}")

@@ -210,19 +210,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset directory")
 
     p = add("collect-replay", cmd_collect_replay,
-            "Record every rollout of an ARS policy-training run as a dataset (many policies of rising "
-            "quality, like D4RL's medium-replay sets).")
+            "Record a policy-training run on the real env as a dataset (many policies of rising quality, "
+            "like D4RL's medium-replay sets): every rollout of an ARS run, or every step of a SAC run.")
     p.add_argument("--env", required=True, help="gymnasium id, e.g. Hopper-v5")
-    p.add_argument("--iterations", type=_positive_int, default=40, help="ARS iterations (2 x --directions episodes each)")
-    p.add_argument("--directions", type=_positive_int, default=8, help="ARS directions per iteration")
-    p.add_argument("--top", type=_positive_int, default=None,
-                   help="best directions per update (default half of --directions)")
-    p.add_argument("--step-size", type=float, default=None, help="ARS step size (default: the task's)")
-    p.add_argument("--noise", type=float, default=None, help="exploration noise (default: the task's)")
-    p.add_argument("--alive-bonus", type=float, default=None,
-                   help="subtracted from each training reward, not from the data's (default: the task's)")
-    p.add_argument("--record-every", type=_positive_int, default=1,
-                   help="record the rollouts of every K-th iteration")
+    p.add_argument("--algorithm", choices=("ars", "sac"), default="ars",
+                   help="ars: linear policies, one per episode (default); sac: TorchRL's SAC, its replay buffer")
+    ars = p.add_argument_group("ARS (--algorithm ars)")
+    ars.add_argument("--iterations", type=_positive_int, default=None,
+                     help="ARS iterations (2 x --directions episodes each; default 40)")
+    ars.add_argument("--directions", type=_positive_int, default=None, help="ARS directions per iteration (default 8)")
+    ars.add_argument("--top", type=_positive_int, default=None,
+                     help="best directions per update (default half of --directions)")
+    ars.add_argument("--step-size", type=float, default=None, help="ARS step size (default: the task's)")
+    ars.add_argument("--noise", type=float, default=None, help="exploration noise (default: the task's)")
+    ars.add_argument("--alive-bonus", type=float, default=None,
+                     help="subtracted from each training reward, not from the data's (default: the task's)")
+    ars.add_argument("--record-every", type=_positive_int, default=None,
+                     help="record the rollouts of every K-th iteration (default 1)")
+    sac = p.add_argument_group("SAC (--algorithm sac)")
+    sac.add_argument("--steps", type=_positive_int, default=None, help="env steps of the run (default 100000)")
+    sac.add_argument("--random-steps", type=_count, default=None,
+                     help="leading uniform-random steps (default 5000)")
+    sac.add_argument("--hidden", type=_positive_int, default=None, help="hidden width of SAC's networks (default 128)")
     p.add_argument("--max-steps", type=_positive_int, default=1000, help="step limit per episode")
     p.add_argument("--seed", type=int, default=0, help="seed of the run")
     p.add_argument("--out", required=True, help="dataset directory to create")

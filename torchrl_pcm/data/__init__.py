@@ -1,5 +1,5 @@
-"""Data: collecting transitions from real envs (from given policies, or every rollout of a
-policy-training run), and TrajectoryDataset (validation, episodes, format adapters, storage),
+"""Data: collecting transitions from real envs (from given policies, or every transition of a
+policy-training run: ARS or SAC), and TrajectoryDataset (validation, episodes, format adapters, storage),
 in memory or memory-mapped for data larger than RAM.
 
 Real-env factories live in :mod:`torchrl_pcm.envs.factory` and ground-truth values in
@@ -20,6 +20,7 @@ from torchrl_pcm.data.dataset import (
 from torchrl_pcm.data.info import DatasetInfo
 from torchrl_pcm.data.memmap import MemmapTrajectoryDataset
 from torchrl_pcm.data.replay_run import collect_training_run
+from torchrl_pcm.data.sac_run import collect_sac_run
 from torchrl_pcm.data.writer import DatasetWriter
 
 __all__ = [
@@ -33,6 +34,7 @@ __all__ = [
     "MemmapTrajectoryDataset",
     "TrajectoryDataset",
     "collect",
+    "collect_sac_run",
     "collect_seeds",
     "collect_training_run",
 ]

@@ -17,8 +17,10 @@ Reset seeds: each iteration draws ``directions`` seeds from the run's generator;
 ``-`` rollouts of direction ``k`` share seed ``k`` (ARS's antithetic pairs). They are recorded
 per episode in ``DatasetInfo.extra["reset_seeds"]``.
 
-A TorchRL replay buffer of another training run (SAC, ...) is read by
-:meth:`~torchrl_pcm.data.TrajectoryDataset.from_replay_buffer` instead (see the data guide).
+A TorchRL SAC run made here is :func:`~torchrl_pcm.data.sac_run.collect_sac_run`; a behaviour
+spec ``replay:ars,...`` or ``replay:sac,...`` names either (:func:`parse_replay_spec`,
+:func:`record_training_run`). The replay buffer of a run of your own is read by
+:meth:`~torchrl_pcm.data.TrajectoryDataset.from_replay_buffer` (see the data guide).
 """
 
 from __future__ import annotations
@@ -29,8 +31,9 @@ from tqdm.auto import tqdm
 
 from torchrl_pcm.data.ars import ARS, training_run_settings
 from torchrl_pcm.data.info import DatasetInfo
+from torchrl_pcm.data.sac_run import SAC_DEFAULTS, collect_sac_run
 
-__all__ = ["REPLAY_SPEC_PREFIX", "collect_training_run", "is_replay_spec", "parse_replay_spec"]
+__all__ = ["REPLAY_SPEC_PREFIX", "collect_training_run", "is_replay_spec", "parse_replay_spec", "record_training_run"]
 
 _ITERATIONS, _RECORD_EVERY = 40, 1
 
@@ -151,8 +154,12 @@ def _as_tensordict(tr: dict, pid: int) -> TensorDict:
 
 #: A behaviour spec that names a training run instead of a policy (see :func:`parse_replay_spec`).
 REPLAY_SPEC_PREFIX = "replay:"
-_SPEC_KEYS = {"iterations": int, "directions": int, "top": int, "record_every": int, "step_size": float,
-              "noise": float, "alive_bonus": float}
+_SPEC_KEYS = {
+    "ars": {"iterations": int, "directions": int, "top": int, "record_every": int, "step_size": float,
+            "noise": float, "alive_bonus": float},
+    "sac": {"steps": int, "random_steps": int, "hidden": int, "batch_size": int, "lr": float, "gamma": float,
+            "tau": float, "frames_per_batch": int},
+}
 
 
 def is_replay_spec(spec: str) -> bool:
@@ -166,37 +173,62 @@ def is_replay_spec(spec: str) -> bool:
 
 
 def parse_replay_spec(spec: str, env_id: str | None = None) -> dict:
-    """``replay:ars[,KEY=VALUE...]`` -> keyword arguments of :func:`collect_training_run`.
+    """``replay:ALGORITHM[,KEY=VALUE...]`` -> the settings of the run (see :func:`record_training_run`).
 
-    Keys: ``iterations``, ``directions``, ``top``, ``record_every``, ``step_size``, ``noise``,
-    ``alive_bonus``. The env, the seed and the step limit come from where the spec is used (the
-    benchmark's ``env_id``, ``data_seed`` and ``max_steps``). With ``env_id``, every key is
-    filled in (the defaults for that task), so the result names the whole run.
+    ``replay:ars``: keyword arguments of :func:`collect_training_run` (keys ``iterations``,
+    ``directions``, ``top``, ``record_every``, ``step_size``, ``noise``, ``alive_bonus``).
+    ``replay:sac``: ``{"algorithm": "sac"}`` and keyword arguments of
+    :func:`~torchrl_pcm.data.sac_run.collect_sac_run` (keys ``steps``, ``random_steps``,
+    ``hidden``, ``batch_size``, ``lr``, ``gamma``, ``tau``, ``frames_per_batch``). The env, the
+    seed and the step limit come from where the spec is used (the benchmark's ``env_id``,
+    ``data_seed`` and ``max_steps``). With ``env_id``, every key is filled in (the defaults for
+    that task), so the result names the whole run.
 
     Examples:
         >>> parse_replay_spec("replay:ars,iterations=40,record_every=2")
         {'iterations': 40, 'record_every': 2}
         >>> parse_replay_spec("replay:ars", "Hopper-v5")["alive_bonus"]
         1.0
+        >>> parse_replay_spec("replay:sac,steps=2000")
+        {'algorithm': 'sac', 'steps': 2000}
     """
     if not is_replay_spec(spec):
         raise ValueError(f"a training-run spec starts with {REPLAY_SPEC_PREFIX!r}, got {spec!r}")
     algorithm, *items = spec[len(REPLAY_SPEC_PREFIX):].split(",")
-    if algorithm != "ars":
-        raise ValueError(f"training-run spec {spec!r}: unknown algorithm {algorithm!r}; expected 'ars' "
-                         f"(e.g. replay:ars,iterations=40)")
+    if algorithm not in _SPEC_KEYS:
+        raise ValueError(f"training-run spec {spec!r}: unknown algorithm {algorithm!r}; expected one of "
+                         f"{sorted(_SPEC_KEYS)} (e.g. replay:ars,iterations=40 or replay:sac,steps=100000)")
+    types = _SPEC_KEYS[algorithm]
     out = {}
     for item in items:
         key, sep, value = item.partition("=")
-        if not sep or key not in _SPEC_KEYS:
+        if not sep or key not in types:
             raise ValueError(f"training-run spec {spec!r}: expected KEY=VALUE with KEY one of "
-                             f"{sorted(_SPEC_KEYS)}, got {item!r}")
+                             f"{sorted(types)}, got {item!r}")
         try:
-            out[key] = _SPEC_KEYS[key](value)
+            out[key] = types[key](value)
         except ValueError:
             raise ValueError(f"training-run spec {spec!r}: {key} must be a "
-                             f"{_SPEC_KEYS[key].__name__}, got {value!r}") from None
+                             f"{types[key].__name__}, got {value!r}") from None
+    if algorithm == "sac":  # ARS's settings carry no algorithm key: older saved runs keep their keys
+        return {"algorithm": "sac", **(SAC_DEFAULTS if env_id is not None else {}), **out}
     if env_id is not None:
         run = {"iterations": out.pop("iterations", _ITERATIONS), "record_every": out.pop("record_every", _RECORD_EVERY)}
         out = {**run, **training_run_settings(env_id, **out)}
     return out
+
+
+def record_training_run(env_id: str, run: dict, seed: int = 0, max_steps: int = 1000,
+                        progress: bool = True) -> TensorDict:
+    """The data of the training run that :func:`parse_replay_spec` describes: an ARS run
+    (:func:`collect_training_run`) or, with ``run["algorithm"] == "sac"``, a SAC run
+    (:func:`~torchrl_pcm.data.sac_run.collect_sac_run`).
+
+    Examples:
+        >>> run = parse_replay_spec("replay:ars,iterations=1,directions=1", "Pendulum-v1")
+        >>> record_training_run("Pendulum-v1", run, max_steps=5, progress=False).batch_size
+        torch.Size([10])
+    """
+    run = dict(run)
+    collect_run = collect_sac_run if run.pop("algorithm", "ars") == "sac" else collect_training_run
+    return collect_run(env_id, **run, seed=seed, max_steps=max_steps, progress=progress)
