@@ -1,0 +1,101 @@
+"""Does an imagined rollout earn less than the real one from its first steps, or drift away over time?
+
+    PYTHONPATH=. python benchmarks/imagined_drift.py /tmp/sacrep/pcm-8000 /tmp/sacrep/pam-equal \\
+        --targets ppo sac+gauss=0.2 --plot docs/img/imagined-drift-halfcheetah-sac.png
+
+For each finished ``torchrl-pcm benchmark`` run (its saved models, every seed) and each target:
+the mean reward per step, in windows of ``--window`` steps, of ``--rollouts`` imagined rollouts
+(``PCMEnv`` with the run's settings, from the data's episode starts; mean predictions, or
+sampled ones with ``--sample``) against ``--episodes`` real
+episodes (``collect``, reset seeds apart from the truth's). A gap that is there from the first
+window is a biased reward or dynamics; one that opens with time is compounding error. The real
+episodes only describe; nothing is chosen on them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import torch
+
+from benchmarks._tables import cell, save_figure
+from torchrl_pcm.benchmark import make_policies
+from torchrl_pcm.data import TrajectoryDataset, collect
+from torchrl_pcm.envs import PCMEnv
+from torchrl_pcm.world_model import PolicyConditionedWorldModel
+
+
+def windowed(reward: torch.Tensor, window: int) -> list[float]:
+    """``reward`` ``[rows, T]`` -> the mean reward per step of each ``window``-step slice."""
+    return [float(reward[:, t:t + window].mean()) for t in range(0, reward.shape[1], window)]
+
+
+def imagined(run: Path, kind: str, seed: str, policy, config: dict, data, rollouts: int, sample: bool) -> torch.Tensor:
+    model = PolicyConditionedWorldModel.load(run / f"seed{seed}" / f"{kind.lower()}.pt").eval()
+    steps = config["eval_max_steps"] or config["max_steps"]
+    env = PCMEnv(model, data, env_id=config["env_id"], max_steps=steps, seed=int(seed), batch_size=(rollouts,),
+                 sample=sample, member_sampling=config.get("member_sampling", "trajectory"))
+    with torch.no_grad():
+        td = env.rollout(steps, policy, break_when_any_done=False)
+    return td["next", "reward"].squeeze(-1)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("runs", type=Path, nargs="+", help="finished benchmark --out folders (models saved)")
+    parser.add_argument("--data", type=Path, help="the runs' dataset folder (default: RUN/data of the first run)")
+    parser.add_argument("--targets", nargs="+", required=True, help="target names of the runs' results.json")
+    parser.add_argument("--rollouts", type=int, default=8, help="imagined rollouts per target and model")
+    parser.add_argument("--episodes", type=int, default=2, help="real episodes per target")
+    parser.add_argument("--window", type=int, default=100, help="steps per window")
+    parser.add_argument("--sample", action="store_true",
+                        help="imagine with sampled predictions (PCMEnv(sample=True)) instead of the mean")
+    parser.add_argument("--plot", type=Path, help="write reward per step against time here")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    first = json.loads((args.runs[0] / "results.json").read_text())
+    c = first["config"]
+    data = TrajectoryDataset.load(args.data or args.runs[0] / "data")
+    policies = make_policies(args.targets, c["env_id"], c["policy_dir"])
+    curves = {}  # (target, label) -> windows
+    for name, policy in policies.items():
+        real = collect(c["env_id"], {name: policy}, args.episodes, max_steps=c["max_steps"], seed=10_000,
+                       progress=False)
+        rewards = real["next", "reward"].reshape(args.episodes, -1)  # HalfCheetah-like: fixed-length episodes
+        curves[name, "real"] = [windowed(rewards, args.window)]
+        for run in args.runs:
+            results = json.loads((run / "results.json").read_text())
+            for kind, by_seed in results["estimate_details"].items():
+                if kind == "FQE":
+                    continue
+                label = f"{run.name} {kind}"
+                curves[name, label] = [windowed(imagined(run, kind, s, policy, results["config"], data, args.rollouts,
+                                                         args.sample),
+                                                args.window) for s in by_seed]
+    windows = len(next(iter(curves.values()))[0])
+    print(f"\nmean reward per step by {args.window}-step window (models: mean ± std over seeds)\n")
+    print("| target | source | " + " | ".join(f"{i * args.window}-" for i in range(windows)) + " |")
+    print("|---|---|" + "---|" * windows)
+    for (name, label), per_seed in curves.items():
+        cols = list(zip(*per_seed))
+        print(f"| {name} | {label} | " + " | ".join(cell(col, ".2f") if len(col) > 1 else f"{col[0]:.2f}"
+                                                   for col in cols) + " |")
+    if args.plot:
+        import matplotlib.pyplot as plt
+
+        fig, axes = plt.subplots(1, len(policies), figsize=(5 * len(policies), 3.4), squeeze=False)
+        x = [(i + 0.5) * args.window for i in range(windows)]
+        for ax, name in zip(axes[0], policies):
+            for (target, label), per_seed in curves.items():
+                if target == name:
+                    ax.plot(x, torch.tensor(per_seed).mean(0), marker="o", ms=3, label=label,
+                            **({"color": "k"} if label == "real" else {}))
+            ax.set(title=name, xlabel="step", ylabel="mean reward per step")
+        axes[0][-1].legend(fontsize=7)
+        save_figure(fig, args.plot)
+
+
+if __name__ == "__main__":
+    main()
