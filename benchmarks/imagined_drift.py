@@ -7,9 +7,13 @@ For each finished ``torchrl-pcm benchmark`` run (its saved models, every seed) a
 the mean reward per step, in windows of ``--window`` steps, of ``--rollouts`` imagined rollouts
 (``PCMEnv`` with the run's settings, from the data's episode starts; mean predictions, or
 sampled ones with ``--sample``) against ``--episodes`` real
-episodes (``collect``, reset seeds apart from the truth's). A gap that is there from the first
-window is a biased reward or dynamics; one that opens with time is compounding error. The real
-episodes only describe; nothing is chosen on them.
+episodes (``collect``, reset seeds apart from the truth's), and beside them each model's
+teacher-forced reward: its one-step prediction along the real episodes (the encoder reading the
+real trajectory), what imagination would earn if it never left the real states. A teacher-forced
+reward far below the real one is a biased model; a close one with a low imagined reward means
+the imagined states left the real ones (compounding error), and the windows say how soon. For
+tasks whose episodes never end early (HalfCheetah, Swimmer); single models. The real episodes
+only describe; nothing is chosen on them.
 """
 
 from __future__ import annotations
@@ -42,6 +46,19 @@ def imagined(run: Path, kind: str, seed: str, policy, config: dict, data, rollou
     return td["next", "reward"].squeeze(-1)
 
 
+@torch.no_grad()
+def teacher_forced(run: Path, kind: str, seed: str, real) -> torch.Tensor:
+    """The model's one-step reward (mean prediction) along the real episodes ``[E, T]``, the
+    encoder reading the real trajectory: what imagination would earn if it never left the real states."""
+    model = PolicyConditionedWorldModel.load(run / f"seed{seed}" / f"{kind.lower()}.pt").eval()
+    if model.ensemble_size != 1:
+        raise SystemExit(f"{run}: teacher forcing here takes single models, got an ensemble of {model.ensemble_size}")
+    obs, action = real.get("observation"), real.get("action")
+    embeddings, _ = model.sequence(obs, action)
+    _, reward = model.denormalize_targets(obs, model.predict(obs, action, embeddings).loc)
+    return reward.squeeze(-1)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("runs", type=Path, nargs="+", help="finished benchmark --out folders (models saved)")
@@ -61,10 +78,12 @@ def main() -> None:
     policies = make_policies(args.targets, c["env_id"], c["policy_dir"])
     curves = {}  # (target, label) -> windows
     for name, policy in policies.items():
-        real = collect(c["env_id"], {name: policy}, args.episodes, max_steps=c["max_steps"], seed=10_000,
-                       progress=False)
-        rewards = real["next", "reward"].reshape(args.episodes, -1)  # HalfCheetah-like: fixed-length episodes
-        curves[name, "real"] = [windowed(rewards, args.window)]
+        real = TrajectoryDataset(collect(c["env_id"], {name: policy}, args.episodes, max_steps=c["max_steps"],
+                                         seed=10_000, progress=False))
+        if (real.episode_lengths != real.episode_lengths[0]).any():
+            raise SystemExit(f"{name}: real episodes of different lengths; this script is for tasks that never end early")
+        episodes = real.episodes()
+        curves[name, "real"] = [windowed(episodes.get(("next", "reward")).squeeze(-1), args.window)]
         for run in args.runs:
             results = json.loads((run / "results.json").read_text())
             for kind, by_seed in results["estimate_details"].items():
@@ -74,6 +93,8 @@ def main() -> None:
                 curves[name, label] = [windowed(imagined(run, kind, s, policy, results["config"], data, args.rollouts,
                                                          args.sample),
                                                 args.window) for s in by_seed]
+                curves[name, f"{label} teacher-forced"] = [windowed(teacher_forced(run, kind, s, episodes), args.window)
+                                                           for s in by_seed]
     windows = len(next(iter(curves.values()))[0])
     print(f"\nmean reward per step by {args.window}-step window (models: mean ± std over seeds)\n")
     print("| target | source | " + " | ".join(f"{i * args.window}-" for i in range(windows)) + " |")
@@ -90,8 +111,8 @@ def main() -> None:
         for ax, name in zip(axes[0], policies):
             for (target, label), per_seed in curves.items():
                 if target == name:
-                    ax.plot(x, torch.tensor(per_seed).mean(0), marker="o", ms=3, label=label,
-                            **({"color": "k"} if label == "real" else {}))
+                    style = {"color": "k"} if label == "real" else {"ls": "--"} if "teacher" in label else {}
+                    ax.plot(x, torch.tensor(per_seed).mean(0), marker="o", ms=3, label=label, **style)
             ax.set(title=name, xlabel="step", ylabel="mean reward per step")
         axes[0][-1].legend(fontsize=7)
         save_figure(fig, args.plot)
