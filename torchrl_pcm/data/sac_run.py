@@ -31,7 +31,8 @@ from torchrl_pcm.envs.factory import make_env
 __all__ = ["SAC_DEFAULTS", "collect_sac_run"]
 
 #: The run's settings when not given (Haarnoja et al. 2018's, but 128-unit networks: on this
-#: project's 2-core CPU a 256-unit update costs about 15 ms, a 128-unit one about 6 ms).
+#: project's 2-core CPU one SACLoss update with 256-unit networks costs about 15-18 ms, with
+#: 128-unit ones about 11 ms, mostly TorchRL's own overhead).
 SAC_DEFAULTS = {"steps": 100_000, "random_steps": 5_000, "hidden": 128, "batch_size": 256, "lr": 3e-4,
                 "gamma": 0.99, "tau": 0.005, "frames_per_batch": 1_000}
 
