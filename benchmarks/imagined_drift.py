@@ -36,8 +36,7 @@ def windowed(reward: torch.Tensor, window: int) -> list[float]:
     return [float(reward[:, t:t + window].mean()) for t in range(0, reward.shape[1], window)]
 
 
-def imagined(run: Path, kind: str, seed: str, policy, config: dict, data, rollouts: int, sample: bool) -> torch.Tensor:
-    model = PolicyConditionedWorldModel.load(run / f"seed{seed}" / f"{kind.lower()}.pt").eval()
+def imagined(model, seed: str, policy, config: dict, data, rollouts: int, sample: bool) -> torch.Tensor:
     steps = config["eval_max_steps"] or config["max_steps"]
     env = PCMEnv(model, data, env_id=config["env_id"], max_steps=steps, seed=int(seed), batch_size=(rollouts,),
                  sample=sample, member_sampling=config.get("member_sampling", "trajectory"))
@@ -47,12 +46,9 @@ def imagined(run: Path, kind: str, seed: str, policy, config: dict, data, rollou
 
 
 @torch.no_grad()
-def teacher_forced(run: Path, kind: str, seed: str, real) -> torch.Tensor:
+def teacher_forced(model, real) -> torch.Tensor:
     """The model's one-step reward (mean prediction) along the real episodes ``[E, T]``, the
     encoder reading the real trajectory: what imagination would earn if it never left the real states."""
-    model = PolicyConditionedWorldModel.load(run / f"seed{seed}" / f"{kind.lower()}.pt").eval()
-    if model.ensemble_size != 1:
-        raise SystemExit(f"{run}: teacher forcing here takes single models, got an ensemble of {model.ensemble_size}")
     obs, action = real.get("observation"), real.get("action")
     embeddings, _ = model.sequence(obs, action)
     _, reward = model.denormalize_targets(obs, model.predict(obs, action, embeddings).loc)
@@ -90,11 +86,14 @@ def main() -> None:
                 if kind == "FQE":
                     continue
                 label = f"{run.name} {kind}"
-                curves[name, label] = [windowed(imagined(run, kind, s, policy, results["config"], data, args.rollouts,
-                                                         args.sample),
-                                                args.window) for s in by_seed]
-                curves[name, f"{label} teacher-forced"] = [windowed(teacher_forced(run, kind, s, episodes), args.window)
-                                                           for s in by_seed]
+                for seed in by_seed:
+                    model = PolicyConditionedWorldModel.load(run / f"seed{seed}" / f"{kind.lower()}.pt").eval()
+                    if model.ensemble_size != 1:
+                        raise SystemExit(f"{run}: teacher forcing here takes single models, got an ensemble")
+                    rollouts = imagined(model, seed, policy, results["config"], data, args.rollouts, args.sample)
+                    curves.setdefault((name, label), []).append(windowed(rollouts, args.window))
+                    curves.setdefault((name, f"{label} teacher-forced"), []).append(
+                        windowed(teacher_forced(model, episodes), args.window))
     windows = len(next(iter(curves.values()))[0])
     print(f"\nmean reward per step by {args.window}-step window (models: mean ± std over seeds)\n")
     print("| target | source | " + " | ".join(f"{i * args.window}-" for i in range(windows)) + " |")

@@ -156,9 +156,8 @@ def cmd_collect_replay(args) -> None:
     if misplaced:
         raise ValueError(f"{', '.join(misplaced)}: {other.upper()} settings, not used by --algorithm {args.algorithm}")
     _check_output_dir(args.out, "--out", args.overwrite)
-    run = {k: getattr(args, k) for k in _RUN_FLAGS[args.algorithm] if getattr(args, k) is not None}
-    if args.algorithm == "sac":
-        run["algorithm"] = "sac"
+    run = {"algorithm": args.algorithm,
+           **{k: getattr(args, k) for k in _RUN_FLAGS[args.algorithm] if getattr(args, k) is not None}}
     data = record_training_run(args.env, run, seed=args.seed, max_steps=args.max_steps, progress=not args.quiet)
     dataset = TrajectoryDataset(data)
     out = dataset.save(args.out, overwrite=args.overwrite)

@@ -221,8 +221,8 @@ def parse_replay_spec(spec: str, env_id: str | None = None) -> dict:
 def record_training_run(env_id: str, run: dict, seed: int = 0, max_steps: int = 1000,
                         progress: bool = True) -> TensorDict:
     """The data of the training run that :func:`parse_replay_spec` describes: an ARS run
-    (:func:`collect_training_run`) or, with ``run["algorithm"] == "sac"``, a SAC run
-    (:func:`~torchrl_pcm.data.sac_run.collect_sac_run`).
+    (:func:`collect_training_run`; ``run["algorithm"]`` absent or ``"ars"``) or a SAC run
+    (:func:`~torchrl_pcm.data.sac_run.collect_sac_run`; ``"sac"``).
 
     Examples:
         >>> run = parse_replay_spec("replay:ars,iterations=1,directions=1", "Pendulum-v1")
