@@ -11,9 +11,12 @@ episodes (``collect``, reset seeds apart from the truth's), and beside them each
 teacher-forced reward: its one-step prediction along the real episodes (the encoder reading the
 real trajectory), what imagination would earn if it never left the real states. A teacher-forced
 reward far below the real one is a biased model; a close one with a low imagined reward means
-the imagined states left the real ones (compounding error), and the windows say how soon. For
-tasks whose episodes never end early (HalfCheetah, Swimmer); single models. The real episodes
-only describe; nothing is chosen on them.
+the imagined states left the real ones (compounding error), and the windows say how soon.
+``--hold-embedding N`` adds, for PCMs, imagined rollouts whose dynamics read one fixed policy
+embedding at every step, the encoder's after ``N`` steps of the first real episode, instead of
+the one the encoder reads from the imagined trajectory: if those keep the real gait longer, the
+encoder's drift costs the value. For tasks whose episodes never end early (HalfCheetah,
+Swimmer); single models. The real episodes only describe; nothing is chosen on them.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ from benchmarks._tables import cell, save_figure
 from torchrl_pcm.benchmark import make_policies
 from torchrl_pcm.data import TrajectoryDataset, collect
 from torchrl_pcm.envs import PCMEnv
+from torchrl_pcm.keys import EMBEDDING
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
 
@@ -36,12 +40,18 @@ def windowed(reward: torch.Tensor, window: int) -> list[float]:
     return [float(reward[:, t:t + window].mean()) for t in range(0, reward.shape[1], window)]
 
 
-def imagined(model, seed: str, policy, config: dict, data, rollouts: int, sample: bool) -> torch.Tensor:
+def imagined(model, seed: str, policy, config: dict, data, rollouts: int, sample: bool,
+             embedding: torch.Tensor | None = None) -> torch.Tensor:
+    """Imagined rewards ``[rollouts, T]``; with ``embedding``, the dynamics read it at every step."""
     steps = config["eval_max_steps"] or config["max_steps"]
     env = PCMEnv(model, data, env_id=config["env_id"], max_steps=steps, seed=int(seed), batch_size=(rollouts,),
                  sample=sample, member_sampling=config.get("member_sampling", "trajectory"))
+    act = policy
+    if embedding is not None:
+        def act(td):  # the step predicts from the input's embedding, then the encoder reads (s, a)
+            return policy(td).set(EMBEDDING, embedding.expand_as(td.get(EMBEDDING)))
     with torch.no_grad():
-        td = env.rollout(steps, policy, break_when_any_done=False)
+        td = env.rollout(steps, act, break_when_any_done=False)
     return td["next", "reward"].squeeze(-1)
 
 
@@ -65,6 +75,9 @@ def main() -> None:
     parser.add_argument("--window", type=int, default=100, help="steps per window")
     parser.add_argument("--sample", action="store_true",
                         help="imagine with sampled predictions (PCMEnv(sample=True)) instead of the mean")
+    parser.add_argument("--hold-embedding", type=int, metavar="N",
+                        help="PCMs: also imagine with the embedding held at the encoder's after N steps of "
+                             "the first real episode")
     parser.add_argument("--plot", type=Path, help="write reward per step against time here")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -94,6 +107,13 @@ def main() -> None:
                     curves.setdefault((name, label), []).append(windowed(rollouts, args.window))
                     curves.setdefault((name, f"{label} teacher-forced"), []).append(
                         windowed(teacher_forced(model, episodes), args.window))
+                    if args.hold_embedding is not None and model.policy_conditioned:
+                        with torch.no_grad():
+                            z = model.sequence(episodes.get("observation"), episodes.get("action"))[0]
+                        held = imagined(model, seed, policy, results["config"], data, args.rollouts, args.sample,
+                                        embedding=z[0, args.hold_embedding])
+                        curves.setdefault((name, f"{label} z held at real step {args.hold_embedding}"),
+                                          []).append(windowed(held, args.window))
     windows = len(next(iter(curves.values()))[0])
     print(f"\nmean reward per step by {args.window}-step window (models: mean ± std over seeds)\n")
     print("| target | source | " + " | ".join(f"{i * args.window}-" for i in range(windows)) + " |")

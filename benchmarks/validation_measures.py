@@ -32,11 +32,11 @@ from torchrl_pcm.world_model import PolicyConditionedWorldModel
 MEASURES = ("one-step MSE", "replay return error", "replay MSE")
 
 
-def points(run: Path, kind: str) -> list[dict]:
+def points(run: Path, kind: str, data: Path | None = None) -> list[dict]:
     results = json.loads((run / "results.json").read_text())
     names = list(results["true_values"])
     truth = [results["true_values"][n]["value"] for n in names]
-    dataset = TrajectoryDataset.load(run / "data")
+    dataset = TrajectoryDataset.load(data or run / "data")
     out = []
     for seed, by_name in results["estimate_details"][kind].items():
         model = PolicyConditionedWorldModel.load(run / f"seed{seed}" / f"{kind.lower()}.pt").eval()
@@ -61,23 +61,44 @@ def spearman(x, y) -> float:
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", type=Path)
+    parser.add_argument("--data", type=Path, default=None,
+                        help="the runs' dataset, for runs made with --reuse (default: RUN/data)")
+    parser.add_argument("--pool", action="store_true",
+                        help="also a row per method over every run's points (runs of other settings "
+                             "on the same data and targets)")
     parser.add_argument("--methods", nargs="+", default=["PCM", "PAM"])
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     print("| run | method | points | " + " | ".join(f"Spearman: {m} (per seed)" for m in MEASURES) + " |")
     print("|---|---|---|" + "---|" * len(MEASURES))
+    pooled = {kind: [] for kind in args.methods}
     for run in args.runs:
         for kind in args.methods:
-            pts = points(run, kind)
-            err = [p["ope_error"] for p in pts]
-            cells = []
-            for m in MEASURES:
-                per_seed = [spearman([p[m] for p in pts if p["seed"] == s], [p["ope_error"] for p in pts if p["seed"] == s])
-                            for s in sorted({p["seed"] for p in pts})]
-                cells.append(f"{spearman([p[m] for p in pts], err):+.2f} ({np.nanmean(per_seed):+.2f})")
-            print(f"| {run.name} | {kind} | {len(pts)} | " + " | ".join(cells) + " |", flush=True)
+            if not list(run.glob(f"seed*/{kind.lower()}.pt")):
+                continue  # the run did not train this method
+            pts = points(run, kind, args.data)
+            print(row(run.name, kind, pts), flush=True)
             (run / f"validation_{kind.lower()}.json").write_text(json.dumps(pts, indent=1))
+            pooled[kind] += [{**p, "seed": (run.name, p["seed"])} for p in pts]
+    if args.pool:  # per seed: within one run and seed (an ensemble's members)
+        for kind, pts in pooled.items():
+            if pts:
+                print(row("all runs", kind, pts, per_seed=False), flush=True)
+
+
+def row(name: str, kind: str, pts: list[dict], per_seed: bool = True) -> str:
+    """One table row: each measure's Spearman with the OPE error over ``pts`` (and per seed)."""
+    err = [p["ope_error"] for p in pts]
+    cells = []
+    for m in MEASURES:
+        cell = f"{spearman([p[m] for p in pts], err):+.2f}"
+        if per_seed and len(pts) > len({p["seed"] for p in pts}):  # several points per seed
+            by_seed = [spearman([p[m] for p in pts if p["seed"] == s], [p["ope_error"] for p in pts if p["seed"] == s])
+                       for s in sorted({p["seed"] for p in pts})]
+            cell += f" ({np.nanmean(by_seed):+.2f})"
+        cells.append(cell)
+    return f"| {name} | {kind} | {len(pts)} | " + " | ".join(cells) + " |"
 
 
 if __name__ == "__main__":

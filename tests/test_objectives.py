@@ -133,8 +133,38 @@ def test_bad_arguments_are_named():
         PCMLoss(make_model(), rollout_steps=3, rollout_stride=0)
     with pytest.raises(ValueError, match="action_stride must be >= 1"):
         PCMLoss(make_model(), action_stride=0)
+    with pytest.raises(ValueError, match="input_noise must be >= 0"):
+        PCMLoss(make_model(), input_noise=-0.1)
     with pytest.raises(ValueError, match=r"\[B, T, obs_dim\]"):
         PCMLoss(make_model())(chunk()[:, 0])
+
+
+@pytest.mark.parametrize("policy_conditioned", [True, False])
+def test_input_noise_perturbs_what_the_dynamics_read_and_scores_them_against_the_real_next_state(policy_conditioned):
+    model = make_model(policy_conditioned=policy_conditioned)
+    model.obs_std.copy_(torch.tensor([0.5, 1.0, 2.0, 4.0]))
+    td = chunk()
+    sigma = 0.3
+    torch.manual_seed(5)
+    noise = torch.randn_like(td["observation"])
+    # by hand: the same loss on a copy whose observations are perturbed, the encoder reading the real ones
+    perturbed = td.clone().set("observation", td["observation"] + sigma * model.obs_std * noise)
+    embeddings, _ = model.sequence(td["observation"], td["action"])
+    pred = model.predict(perturbed["observation"], td["action"], embeddings)
+    target = model.normalize_targets(perturbed["observation"], td["next", "observation"], td["next", "reward"])
+    by_hand = (pred.loc - target).pow(2).mean()
+    model.train()  # the noise is drawn in train mode only
+    torch.manual_seed(5)
+    noisy = PCMLoss(model, input_noise=sigma, dynamics_loss="mse")(td)
+    torch.testing.assert_close(noisy["dynamics_mse"], by_hand)
+    clean = PCMLoss(model, dynamics_loss="mse")(td)
+    assert not torch.allclose(noisy["dynamics_mse"], clean["dynamics_mse"])
+    if policy_conditioned:  # the encoder and the decoder read the real observations
+        torch.testing.assert_close(noisy["pcm", "hidden"], clean["pcm", "hidden"])
+        torch.testing.assert_close(noisy["action_nll"], clean["action_nll"])
+    model.eval()  # a holdout score: no noise
+    torch.testing.assert_close(PCMLoss(model, input_noise=sigma)(td)["dynamics_mse"],
+                               PCMLoss(model)(td)["dynamics_mse"])
 
 
 def open_loop_by_hand(model, td, steps, stride=1):

@@ -52,6 +52,12 @@ class PCMLoss(LossModule):
             of the processes' gradients is the gradient of one process holding the whole batch.
             :class:`~torchrl_pcm.training.WorldModelTrainer` sets it when it trains across
             processes; ``None`` (default): this batch is the whole batch.
+        input_noise: ``sigma``: while training, the dynamics read each observation plus Gaussian
+            noise of ``sigma`` times the data's observation std, and are scored against the real
+            next observation (the delta target is taken from the noisy input), so the model learns
+            to steer states that left the data back to it, against compounding error in imagined
+            rollouts. The encoder and the decoder read the real observations; a model in eval
+            mode (the holdout scores) gets no noise. ``0`` (default): none.
         condition_on_policy: ``False`` (PCM only; the warm-up of
             ``TrainingConfig.encoder_warmup``): every step's dynamics read the encoder's start
             embedding, a constant, and neither the encoder nor the decoder runs, so the update
@@ -111,6 +117,7 @@ class PCMLoss(LossModule):
         rollout_weight: float = 1.0,
         rollout_stride: int = 1,
         action_stride: int = 1,
+        input_noise: float = 0.0,
         condition_on_policy: bool = True,
     ):
         super().__init__()
@@ -124,6 +131,8 @@ class PCMLoss(LossModule):
             raise ValueError(f"rollout_stride must be >= 1 (1: a chain from every step), got {rollout_stride}")
         if action_stride < 1:
             raise ValueError(f"action_stride must be >= 1 (1: decode every step), got {action_stride}")
+        if not input_noise >= 0:
+            raise ValueError(f"input_noise must be >= 0 (0: none), got {input_noise}")
         # stored as a plain attribute: LossModule's convert_to_functional is not needed here
         self.model = model
         self.action_weight = action_weight
@@ -135,6 +144,7 @@ class PCMLoss(LossModule):
         self.rollout_weight = rollout_weight
         self.rollout_stride = rollout_stride
         self.action_stride = action_stride
+        self.input_noise = input_noise
         self.condition_on_policy = condition_on_policy
 
     @property
@@ -177,9 +187,12 @@ class PCMLoss(LossModule):
             embeddings, last_state = model.initial_state(steps).get("embedding").detach(), None
         else:
             embeddings, last_state = model.sequence(obs, action, state, reset)
-        pred = model.predict(obs, action, embeddings)
+        dyn_obs = obs  # what the dynamics read: with input noise, a perturbed copy
+        if self.input_noise > 0 and model.training:
+            dyn_obs = obs + self.input_noise * model.obs_std * torch.randn_like(obs)
+        pred = model.predict(dyn_obs, action, embeddings)
         target = model.normalize_targets(
-            obs, tensordict.get(k.next_observation), tensordict.get(k.reward)
+            dyn_obs, tensordict.get(k.next_observation), tensordict.get(k.reward)
         )
         # zero the unusable targets first, so a zeroed or NaN next observation never reaches the loss
         target = torch.where(dyn_mask.unsqueeze(-1), target, torch.zeros_like(target))
@@ -193,7 +206,7 @@ class PCMLoss(LossModule):
         chain = None
         if self.rollout_steps > 1:
             next_obs, reward = tensordict.get(k.next_observation), tensordict.get(k.reward)
-            chain = _open_loop_errors(model, obs, action, embeddings, pred.loc, next_obs, reward, dyn_mask,
+            chain = _open_loop_errors(model, dyn_obs, action, embeddings, pred.loc, next_obs, reward, dyn_mask,
                                       self.rollout_steps, self.rollout_stride)
             totals = torch.cat([totals, torch.stack([_member_totals(w, K) for _, w in chain])])
         if self.count_reducer is not None:

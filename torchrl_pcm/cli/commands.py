@@ -215,7 +215,7 @@ def _train(args, run_dir: Path, ctx) -> None:
         num_elites=args.num_elites, bootstrap=args.bootstrap or None, selection_metric=args.selection_metric,
         distributed_sampling=args.distributed_sampling, batch_composition=args.batch_composition,
         lr_schedule=args.lr_schedule, rollout_steps=args.rollout_steps, rollout_stride=args.rollout_stride,
-        action_stride=args.action_stride, encoder_warmup=args.encoder_warmup,
+        action_stride=args.action_stride, encoder_warmup=args.encoder_warmup, input_noise=args.input_noise,
     ).items() if v is not None}
     progress = not args.quiet and main
     if args.resume:
@@ -382,7 +382,7 @@ def cmd_benchmark(args) -> None:
         member_sampling=args.member_sampling,
         selection_metric=args.selection_metric, batch_composition=args.batch_composition,
         lr_schedule=args.lr_schedule, rollout_steps=args.rollout_steps, rollout_stride=args.rollout_stride,
-        action_stride=args.action_stride, encoder_warmup=args.encoder_warmup,
+        action_stride=args.action_stride, encoder_warmup=args.encoder_warmup, input_noise=args.input_noise,
         batch_episodes=args.batch_episodes, chunk_len=args.chunk_len, out_dir=args.out, reuse_dir=args.reuse,
     )
     # None: not given (0 and 0.0 are values, e.g. --action-weight 0)

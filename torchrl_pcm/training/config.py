@@ -49,6 +49,10 @@ class TrainingConfig:
             ``action_stride=s`` scores the action reconstruction at every ``s``-th step only
             (default 4: the holdout error per update is unchanged at 0.8x the CPU time, see
             docs/benchmarks.md; 1: every step, as the paper).
+        input_noise: ``sigma``: the dynamics train on observations perturbed by Gaussian noise
+            of ``sigma`` data stds, scored against the real next observation, so the model
+            learns to pull drifting imagined states back to the data (``PCMLoss(input_noise=)``);
+            ``0`` (default): none. The holdout scores are noise-free.
         checkpoint_every: updates between checkpoints (0: only at the end and at best scores).
         seed: seeds the split, the batch sampling, dropout and the initial weights.
         logger: ``"csv"``, ``"wandb"`` (offline unless WANDB_MODE says otherwise),
@@ -117,6 +121,7 @@ class TrainingConfig:
     rollout_weight: float = 1.0
     rollout_stride: int = 1
     action_stride: int = 4
+    input_noise: float = 0.0
     checkpoint_every: int = 1000
     seed: int = 0
     logger: str | Logger | None = "csv"
@@ -186,5 +191,7 @@ class TrainingConfig:
         if isinstance(w, bool) or not isinstance(w, (int, float)) or w < 0 or (isinstance(w, float) and w >= 1):
             raise ValueError("TrainingConfig.encoder_warmup must be a fraction of max_updates in [0, 1) or a "
                              f"count of updates (an int >= 0), got {w!r}")
+        if isinstance(self.input_noise, bool) or not self.input_noise >= 0:
+            raise ValueError(f"TrainingConfig.input_noise must be a std >= 0 (0: none), got {self.input_noise!r}")
         if not 0.0 < self.holdout_fraction < 1.0:
             raise ValueError(f"holdout_fraction must be in (0, 1), got {self.holdout_fraction}")
