@@ -5,8 +5,10 @@
 Reads finished benchmark runs (``torchrl-pcm benchmark ... --out DIR``; ensemble runs give one
 point per member and seed, single-model runs one per seed). For every saved model it recomputes,
 on the holdout episodes its training held out (same split seed), the one-step dynamics MSE that
-early stopping uses today and the open-loop replay errors of
-:func:`torchrl_pcm.training.validation.replay_errors`, and correlates each with the model's
+early stopping uses today, the open-loop replay errors of
+:func:`torchrl_pcm.training.validation.replay_errors` (each whole episode from its start) and the
+k-step open-loop MSE (``PCMLoss(rollout_steps=k)``'s chains from every 5th step, the encoder
+reading the real history; ``--horizons``), and correlates each with the model's
 normalised absolute OPE error on the run's targets (Spearman over all points, and the mean of the
 per-seed Spearman). Prints a markdown table. The true values are read only to score the
 measures, never to choose anything.
@@ -25,14 +27,15 @@ from scipy import stats
 
 from torchrl_pcm.data import TrajectoryDataset
 from torchrl_pcm.metrics import absolute_error
+from torchrl_pcm.objectives import PCMLoss
 from torchrl_pcm.training import TrainingConfig, WorldModelTrainer
 from torchrl_pcm.training.validation import replay_errors
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
-MEASURES = ("one-step MSE", "replay return error", "replay MSE")
+MEASURES = ["one-step MSE", "replay return error", "replay MSE"]
 
 
-def points(run: Path, kind: str, data: Path | None = None) -> list[dict]:
+def points(run: Path, kind: str, data: Path | None = None, horizons=()) -> list[dict]:
     results = json.loads((run / "results.json").read_text())
     names = list(results["true_values"])
     truth = [results["true_values"][n]["value"] for n in names]
@@ -44,13 +47,19 @@ def points(run: Path, kind: str, data: Path | None = None) -> list[dict]:
         trainer = WorldModelTrainer(model, dataset, config)  # the run's own holdout split
         one_step = trainer.member_holdout_errors()
         replay = replay_errors(model, trainer.holdout_data)
+        episodes = trainer.holdout_data
+        episodes = episodes if model.ensemble_size == 1 else episodes.expand(model.ensemble_size, *episodes.shape)
+        with torch.no_grad():
+            chains = {k: PCMLoss(model, rollout_steps=k, rollout_stride=5)(episodes)["member_rollout_mse"]
+                      for k in horizons}
         members = ([by_name[n]["member_values"] for n in names] if by_name[names[0]].get("member_values")
                    else [[by_name[n]["value"]] for n in names])
         values = np.array(members)  # [targets, K]
         for k in range(values.shape[1]):
             out.append({"seed": int(seed), "member": k, "ope_error": absolute_error(truth, values[:, k]),
                         "one-step MSE": float(one_step[k]), "replay return error": float(replay["replay_return_error"][k]),
-                        "replay MSE": float(replay["replay_mse"][k])})
+                        "replay MSE": float(replay["replay_mse"][k]),
+                        **{f"{h}-step MSE": float(chain[k]) for h, chain in chains.items()}})
     return out
 
 
@@ -67,9 +76,12 @@ def main():
                         help="also a row per method over every run's points (runs of other settings "
                              "on the same data and targets)")
     parser.add_argument("--methods", nargs="+", default=["PCM", "PAM"])
+    parser.add_argument("--horizons", type=int, nargs="*", default=[5, 20],
+                        help="the k of each k-step open-loop MSE")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    MEASURES.extend(f"{h}-step MSE" for h in args.horizons)
     print("| run | method | points | " + " | ".join(f"Spearman: {m} (per seed)" for m in MEASURES) + " |")
     print("|---|---|---|" + "---|" * len(MEASURES))
     pooled = {kind: [] for kind in args.methods}
@@ -77,7 +89,7 @@ def main():
         for kind in args.methods:
             if not list(run.glob(f"seed*/{kind.lower()}.pt")):
                 continue  # the run did not train this method
-            pts = points(run, kind, args.data)
+            pts = points(run, kind, args.data, args.horizons)
             print(row(run.name, kind, pts), flush=True)
             (run / f"validation_{kind.lower()}.json").write_text(json.dumps(pts, indent=1))
             pooled[kind] += [{**p, "seed": (run.name, p["seed"])} for p in pts]

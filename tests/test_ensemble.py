@@ -103,6 +103,16 @@ def test_loss_and_gradients_of_each_member_are_those_of_the_separate_model():
                                        rtol=1e-4, atol=1e-5, msg=name)
 
 
+def test_each_members_open_loop_error_is_that_of_the_separate_model():
+    model = ensemble().eval()
+    data = chunk(3, K)
+    chains = PCMLoss(model, rollout_steps=3)(data)["member_rollout_mse"]
+    separate = [PCMLoss(model.select_members([k]).eval(), rollout_steps=3)(data[k])["member_rollout_mse"]
+                for k in range(K)]
+    torch.testing.assert_close(chains, torch.cat(separate), rtol=0, atol=ATOL)
+    assert len(set(chains.tolist())) == K  # the members differ
+
+
 def test_members_differ_and_the_loss_refuses_unbatched_chunks():
     model = ensemble()
     pred = model.predict(torch.zeros(K, 4, OBS), torch.zeros(K, 4, ACT), model.initial_state((K, 4))["embedding"])

@@ -199,6 +199,7 @@ def test_open_loop_loss_matches_feeding_the_model_its_own_predictions(policy_con
     td = chunk(B=3, T=7, mask=mask)
     out = PCMLoss(model, rollout_steps=4, rollout_weight=0.5)(td)
     torch.testing.assert_close(out["loss_rollout"], 0.5 * open_loop_by_hand(model, td, 4))
+    torch.testing.assert_close(out["member_rollout_mse"], open_loop_by_hand(model, td, 4).reshape(1))  # unweighted
     one_step = PCMLoss(model)(td)
     assert "loss_rollout" not in one_step.keys()
     torch.testing.assert_close(out["loss_dynamics"], one_step["loss_dynamics"])  # the one-step term is unchanged

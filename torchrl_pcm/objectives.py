@@ -70,7 +70,7 @@ class PCMLoss(LossModule):
     carried state is ignored), so one batch may mix chunks that continue episodes and chunks
     that start them. The output holds ``loss_dynamics``, ``loss_action``, ``loss_logvar_bound``
     (and ``loss_termination``, ``loss_rollout``), the diagnostics ``dynamics_mse`` and
-    ``action_nll``, and the detached encoder state after the chunk under ``("pcm", "hidden")`` /
+    ``action_nll`` (and each member's ``loss_rollout`` before its weight, ``member_rollout_mse``), and the detached encoder state after the chunk under ``("pcm", "hidden")`` /
     ``("pcm", "embedding")`` (``[B, ...]``) for truncated BPTT.
 
     An ensemble of ``K`` members reads ``[K, B, T]`` chunks, member ``k`` its slice ``k``. Each
@@ -226,8 +226,10 @@ class PCMLoss(LossModule):
             "member_dynamics_mse": member_mse.detach(),
         }
         if chain is not None:  # each horizon's members' means, averaged over the horizons
-            horizons = [_member_means(err, w, total).sum() for (err, w), total in zip(chain, totals[-len(chain):])]
-            out["loss_rollout"] = self.rollout_weight * torch.stack(horizons).mean()
+            horizons = [_member_means(err, w, total) for (err, w), total in zip(chain, totals[-len(chain):])]
+            member_rollout = torch.stack(horizons).mean(0)
+            out["loss_rollout"] = self.rollout_weight * member_rollout.sum()
+            out["member_rollout_mse"] = member_rollout.detach()
         if conditioned:
             dist = model.decode(obs[decoded], embeddings[decoded])
             margin = 1e-3 * (model.action_high - model.action_low)
