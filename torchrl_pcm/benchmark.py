@@ -92,8 +92,7 @@ class BenchmarkConfig:
         confidence: level of the reported intervals (coverage is measured at this level).
         selection_metric: the holdout score that picks each model's kept weights (see
             :class:`~torchrl_pcm.training.TrainingConfig`).
-        batch_composition, lr_schedule, rollout_steps, rollout_stride, action_stride, encoder_warmup,
-        input_noise: as in
+        batch_composition, lr_schedule, rollout_steps, rollout_stride, action_stride, encoder_warmup, input_noise: as in
             :class:`~torchrl_pcm.training.TrainingConfig`.
         num_rollouts, eval_max_steps, gamma: OPE settings (``evaluate(num_rollouts=,
             max_steps=eval_max_steps)``); ``eval_max_steps=None`` uses ``max_steps``. The true
