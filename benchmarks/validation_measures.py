@@ -32,7 +32,7 @@ from torchrl_pcm.training import TrainingConfig, WorldModelTrainer
 from torchrl_pcm.training.validation import replay_errors
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
-MEASURES = ["one-step MSE", "replay return error", "replay MSE"]
+MEASURES = ("one-step MSE", "replay return error", "replay MSE")  # and each "k-step MSE"
 
 
 def points(run: Path, kind: str, data: Path | None = None, horizons=()) -> list[dict]:
@@ -81,29 +81,29 @@ def main():
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    MEASURES.extend(f"{h}-step MSE" for h in args.horizons)
-    print("| run | method | points | " + " | ".join(f"Spearman: {m} (per seed)" for m in MEASURES) + " |")
-    print("|---|---|---|" + "---|" * len(MEASURES))
+    measures = [*MEASURES, *(f"{h}-step MSE" for h in args.horizons)]
+    print("| run | method | points | " + " | ".join(f"Spearman: {m} (per seed)" for m in measures) + " |")
+    print("|---|---|---|" + "---|" * len(measures))
     pooled = {kind: [] for kind in args.methods}
     for run in args.runs:
         for kind in args.methods:
             if not list(run.glob(f"seed*/{kind.lower()}.pt")):
                 continue  # the run did not train this method
             pts = points(run, kind, args.data, args.horizons)
-            print(row(run.name, kind, pts), flush=True)
+            print(row(run.name, kind, pts, measures), flush=True)
             (run / f"validation_{kind.lower()}.json").write_text(json.dumps(pts, indent=1))
             pooled[kind] += [{**p, "seed": (run.name, p["seed"])} for p in pts]
     if args.pool:  # per seed: within one run and seed (an ensemble's members)
         for kind, pts in pooled.items():
             if pts:
-                print(row("all runs", kind, pts, per_seed=False), flush=True)
+                print(row("all runs", kind, pts, measures, per_seed=False), flush=True)
 
 
-def row(name: str, kind: str, pts: list[dict], per_seed: bool = True) -> str:
+def row(name: str, kind: str, pts: list[dict], measures: list[str], per_seed: bool = True) -> str:
     """One table row: each measure's Spearman with the OPE error over ``pts`` (and per seed)."""
     err = [p["ope_error"] for p in pts]
     cells = []
-    for m in MEASURES:
+    for m in measures:
         cell = f"{spearman([p[m] for p in pts], err):+.2f}"
         if per_seed and len(pts) > len({p["seed"] for p in pts}):  # several points per seed
             by_seed = [spearman([p[m] for p in pts if p["seed"] == s], [p["ope_error"] for p in pts if p["seed"] == s])

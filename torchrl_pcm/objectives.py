@@ -70,8 +70,9 @@ class PCMLoss(LossModule):
     carried state is ignored), so one batch may mix chunks that continue episodes and chunks
     that start them. The output holds ``loss_dynamics``, ``loss_action``, ``loss_logvar_bound``
     (and ``loss_termination``, ``loss_rollout``), the diagnostics ``dynamics_mse`` and
-    ``action_nll`` (and each member's ``loss_rollout`` before its weight, ``member_rollout_mse``), and the detached encoder state after the chunk under ``("pcm", "hidden")`` /
-    ``("pcm", "embedding")`` (``[B, ...]``) for truncated BPTT.
+    ``action_nll`` (and ``member_rollout_mse``, each member's open-loop error before
+    ``rollout_weight``), and the detached encoder state after the chunk under
+    ``("pcm", "hidden")`` / ``("pcm", "embedding")`` (``[B, ...]``) for truncated BPTT.
 
     An ensemble of ``K`` members reads ``[K, B, T]`` chunks, member ``k`` its slice ``k``. Each
     term is a per-member average and the loss sums them over members, so every member gets the
