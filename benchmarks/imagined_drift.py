@@ -56,13 +56,14 @@ def imagined(model, seed: str, policy, config: dict, data, rollouts: int, sample
 
 
 @torch.no_grad()
-def teacher_forced(model, real) -> torch.Tensor:
+def teacher_forced(model, real) -> tuple[torch.Tensor, torch.Tensor | None]:
     """The model's one-step reward (mean prediction) along the real episodes ``[E, T]``, the
-    encoder reading the real trajectory: what imagination would earn if it never left the real states."""
+    encoder reading the real trajectory: what imagination would earn if it never left the real
+    states; and the embeddings it read (``None`` for PAM)."""
     obs, action = real.get("observation"), real.get("action")
     embeddings, _ = model.sequence(obs, action)
     _, reward = model.denormalize_targets(obs, model.predict(obs, action, embeddings).loc)
-    return reward.squeeze(-1)
+    return reward.squeeze(-1), embeddings
 
 
 def main() -> None:
@@ -105,11 +106,9 @@ def main() -> None:
                         raise SystemExit(f"{run}: teacher forcing here takes single models, got an ensemble")
                     rollouts = imagined(model, seed, policy, results["config"], data, args.rollouts, args.sample)
                     curves.setdefault((name, label), []).append(windowed(rollouts, args.window))
-                    curves.setdefault((name, f"{label} teacher-forced"), []).append(
-                        windowed(teacher_forced(model, episodes), args.window))
+                    forced, z = teacher_forced(model, episodes)
+                    curves.setdefault((name, f"{label} teacher-forced"), []).append(windowed(forced, args.window))
                     if args.hold_embedding is not None and model.policy_conditioned:
-                        with torch.no_grad():
-                            z = model.sequence(episodes.get("observation"), episodes.get("action"))[0]
                         held = imagined(model, seed, policy, results["config"], data, args.rollouts, args.sample,
                                         embedding=z[0, args.hold_embedding])
                         curves.setdefault((name, f"{label} z held at real step {args.hold_embedding}"),
