@@ -122,13 +122,24 @@ def test_train_takes_the_batch_composition_schedule_and_loss_horizon(dataset_dir
     assert main(["train", "--data", str(dataset_dir), "--out", str(out), *TINY_TRAIN,
                  "--batch-composition", "streams", "--lr-schedule", "cosine", "--rollout-steps", "3",
                  "--rollout-stride", "2", "--action-stride", "3", "--encoder-warmup", "10",
-                 "--input-noise", "0.05"]) == 0
+                 "--input-noise", "0.05", "--rollout-encoder", "predicted"]) == 0
     payload = torch.load(tmp_path / "m" / "last.pt", weights_only=True)
     config = payload["trainer_config"]
     assert (config["batch_composition"], config["lr_schedule"], config["rollout_steps"],
             config["rollout_stride"], config["action_stride"], config["encoder_warmup"],
-            config["input_noise"]) == ("streams", "cosine", 3, 2, 3, 10, 0.05)
+            config["input_noise"], config["rollout_encoder"]) == ("streams", "cosine", 3, 2, 3, 10, 0.05, "predicted")
     assert payload["t0"].shape == (config["batch_episodes"],)  # one position per stream
+
+
+def test_train_and_benchmark_pass_on_every_flag_of_the_batch_group():
+    import argparse
+
+    from torchrl_pcm.cli import commands, parser
+
+    group = argparse.ArgumentParser()
+    parser._add_batch_args(group)
+    flags = vars(group.parse_args([]))
+    assert set(commands._batch_flags(argparse.Namespace(**flags))) == set(flags)
 
 
 def test_true_value_writes_json(tmp_path):

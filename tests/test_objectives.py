@@ -135,6 +135,8 @@ def test_bad_arguments_are_named():
         PCMLoss(make_model(), action_stride=0)
     with pytest.raises(ValueError, match="input_noise must be >= 0"):
         PCMLoss(make_model(), input_noise=-0.1)
+    with pytest.raises(ValueError, match="rollout_encoder must be one of"):
+        PCMLoss(make_model(), rollout_steps=3, rollout_encoder="imagined")
     with pytest.raises(ValueError, match=r"\[B, T, obs_dim\]"):
         PCMLoss(make_model())(chunk()[:, 0])
 
@@ -210,6 +212,45 @@ def test_open_loop_loss_matches_feeding_the_model_its_own_predictions(policy_con
     strided = PCMLoss(model, rollout_steps=4, rollout_stride=3)(td)["loss_rollout"]
     torch.testing.assert_close(strided, open_loop_by_hand(model, td, 4, stride=3))
     assert not torch.allclose(strided, open_loop_by_hand(model, td, 4))
+
+
+def imagined_chains_by_hand(model, td, steps, stride=1):
+    """The multi-step term as imagined rollouts: from every ``stride``-th start t, the encoder
+    state that has read the real history before ``s_t``, then the model's own step
+    (:meth:`predict_step`, as ``PCMEnv``) fed the data's actions, its encoder reading the
+    predicted states."""
+    obs, act = td["observation"], td["action"]
+    nxt, rew = td["next", "observation"], td["next", "reward"]
+    B, T = obs.shape[:2]
+    per_horizon = {j: [] for j in range(2, steps + 1)}
+    for b in range(B):
+        for t in range(0, T - 1, stride):
+            state = model.initial_state(()) if t == 0 else model.sequence(obs[b, :t], act[b, :t])[1]
+            s, _, state = model.predict_step(obs[b, t], act[b, t], state)[:3]  # reads the real s_t
+            for u in range(t + 1, min(t + steps, T)):  # the (u - t + 1)-step prediction
+                s_next, r, state = model.predict_step(s, act[b, u], state)[:3]
+                loc = model.normalize_targets(s, s_next, r)
+                per_horizon[u - t + 1].append((loc - model.normalize_targets(s, nxt[b, u], rew[b, u])).pow(2).mean())
+                s = s_next
+    return torch.stack([torch.stack(v).mean() for v in per_horizon.values() if v]).mean()
+
+
+def test_open_loop_chains_can_run_the_encoder_on_their_own_predicted_states():
+    model = make_model()
+    td = chunk(B=2, T=7)
+    out = PCMLoss(model, rollout_steps=4, rollout_stride=2, rollout_encoder="predicted")(td)
+    torch.testing.assert_close(out["member_rollout_mse"], imagined_chains_by_hand(model, td, 4, stride=2).reshape(1))
+    data = PCMLoss(model, rollout_steps=4, rollout_stride=2)(td)
+    assert not torch.allclose(out["member_rollout_mse"], data["member_rollout_mse"])  # the embeddings differ
+    torch.testing.assert_close(out["loss_dynamics"], data["loss_dynamics"])  # the one-step term is the same
+    torch.testing.assert_close(out["pcm", "hidden"], data["pcm", "hidden"])  # and the carried state
+    two = PCMLoss(model, rollout_steps=2, rollout_encoder="predicted")(td)  # no step reads a prediction yet
+    torch.testing.assert_close(two["loss_rollout"], PCMLoss(model, rollout_steps=2)(td)["loss_rollout"])
+    out["loss_rollout"].backward()
+    assert model.encoder.input_layer.weight.grad.abs().sum() > 0
+    pam = make_model(policy_conditioned=False)  # PAM has no encoder: the option changes nothing
+    torch.testing.assert_close(PCMLoss(pam, rollout_steps=3, rollout_encoder="predicted")(td)["loss_rollout"],
+                               PCMLoss(pam, rollout_steps=3)(td)["loss_rollout"])
 
 
 def test_open_loop_loss_ignores_unknown_next_observations_and_keeps_gradients_finite():

@@ -273,6 +273,8 @@ def test_config_errors_are_named():
         TrainingConfig(action_stride=0)
     with pytest.raises(ValueError, match="input_noise must be a std >= 0"):
         TrainingConfig(input_noise=-0.01)
+    with pytest.raises(ValueError, match="TrainingConfig.rollout_encoder must be one of"):
+        TrainingConfig(rollout_encoder="imagined")
 
 
 def test_resume_refuses_same_size_data_with_other_content(hopper_data, tmp_path):

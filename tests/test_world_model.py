@@ -83,6 +83,21 @@ def test_chunked_sequence_carrying_state_equals_one_pass(model):
     torch.testing.assert_close(torch.cat([e1, e2], 1), emb, atol=1e-6, rtol=1e-5)
 
 
+@pytest.mark.parametrize("members", [1, 3])
+def test_every_step_states_are_the_step_by_step_encoder_states(members):
+    model = PolicyConditionedWorldModel(small_config(ensemble_size=members))
+    batch = (4,) if members == 1 else (members, 4)
+    obs, act = torch.randn(*batch, 6, OBS), torch.rand(*batch, 6, ACT) * 2 - 1
+    states, last = model.sequence(obs, act, every_step=True)
+    assert states.batch_size == (*batch, 6) and states["hidden"].shape == (*batch, 6, 3, 16)
+    torch.testing.assert_close(states["embedding"], model.sequence(obs, act)[0])
+    state = model.initial_state(batch)
+    for t in range(6):  # the state at t has read the steps before t
+        torch.testing.assert_close(states[..., t].to_dict(), state.to_dict(), atol=1e-6, rtol=1e-5)
+        state = model.advance(state, obs[..., t, :], act[..., t, :])
+    torch.testing.assert_close(last.to_dict(), state.to_dict(), atol=1e-6, rtol=1e-5)
+
+
 def test_embedding_at_t_never_sees_current_action(model):
     obs, act = torch.randn(2, 6, OBS), torch.rand(2, 6, ACT)
     emb, _ = model.sequence(obs, act)

@@ -92,7 +92,7 @@ class BenchmarkConfig:
         confidence: level of the reported intervals (coverage is measured at this level).
         selection_metric: the holdout score that picks each model's kept weights (see
             :class:`~torchrl_pcm.training.TrainingConfig`).
-        batch_composition, lr_schedule, rollout_steps, rollout_stride, action_stride, encoder_warmup, input_noise: as in
+        batch_composition, lr_schedule, rollout_steps, rollout_stride, rollout_encoder, action_stride, encoder_warmup, input_noise: as in
             :class:`~torchrl_pcm.training.TrainingConfig`.
         num_rollouts, eval_max_steps, gamma: OPE settings (``evaluate(num_rollouts=,
             max_steps=eval_max_steps)``); ``eval_max_steps=None`` uses ``max_steps``. The true
@@ -144,6 +144,7 @@ class BenchmarkConfig:
     lr_schedule: str = TrainingConfig.lr_schedule
     rollout_steps: int = TrainingConfig.rollout_steps
     rollout_stride: int = TrainingConfig.rollout_stride
+    rollout_encoder: str = TrainingConfig.rollout_encoder
     action_stride: int = TrainingConfig.action_stride
     encoder_warmup: int | float = TrainingConfig.encoder_warmup
     input_noise: float = TrainingConfig.input_noise
@@ -195,7 +196,7 @@ class BenchmarkConfig:
             bootstrap=self.bootstrap, selection_metric=self.selection_metric,
             batch_composition=self.batch_composition, lr_schedule=self.lr_schedule,
             rollout_steps=self.rollout_steps, rollout_stride=self.rollout_stride,
-            action_stride=self.action_stride, encoder_warmup=self.encoder_warmup, input_noise=self.input_noise,
+            rollout_encoder=self.rollout_encoder, action_stride=self.action_stride, encoder_warmup=self.encoder_warmup, input_noise=self.input_noise,
             max_updates=self.max_updates, max_time_s=self.max_time_s, seed=seed,
             batch_episodes=self.batch_episodes, chunk_len=self.chunk_len, lr=self.lr,
             action_weight=self.action_weight if kind == "PCM" else 0.0,

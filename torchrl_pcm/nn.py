@@ -213,16 +213,27 @@ class EnsembleGRU(nn.Module):
     def _layer(self, i: int) -> list[torch.Tensor]:
         return [getattr(self, f"{kind}_l{i}") for kind in ("weight_ih", "weight_hh", "bias_ih", "bias_hh")]
 
-    def forward(self, inputs: torch.Tensor, hidden: torch.Tensor):
-        """inputs ``[K, N, T, in]``, hidden ``[K, N, layers, H]`` -> outputs ``[K, N, T, H]``, last ``[K, N, layers, H]``."""
+    def forward(self, inputs: torch.Tensor, hidden: torch.Tensor, every_step: bool = False):
+        """inputs ``[K, N, T, in]``, hidden ``[K, N, layers, H]`` -> outputs ``[K, N, T, H]``, last ``[K, N, layers, H]``.
+
+        ``every_step=True``: instead of the last hidden state, every step's ``[K, N, T, layers, H]``
+        (the state after reading step ``t``), for chains that branch off the sequence.
+        """
         if self.weight_ih_l0.shape[0] == 1:
-            params = [p[0] for i in range(self.num_layers) for p in self._layer(i)]
-            out, last = torch.gru(inputs[0], hidden[0].transpose(0, 1).contiguous(), params, True,
-                                  self.num_layers, 0.0, self.training, False, True)
-            return out.unsqueeze(0), last.transpose(0, 1).unsqueeze(0)
+            # one fused call for all layers, or (every_step) one per layer, whose outputs are its states
+            groups = [range(self.num_layers)] if not every_step else [[i] for i in range(self.num_layers)]
+            x, states = inputs[0], []
+            for layers in groups:
+                params = [p[0] for i in layers for p in self._layer(i)]
+                h0 = hidden[0, :, layers[0]:layers[-1] + 1].transpose(0, 1).contiguous()
+                x, last = torch.gru(x, h0, params, True, len(layers), 0.0, self.training, False, True)
+                states.append(x)
+            if every_step:
+                return x.unsqueeze(0), torch.stack(states, 2).unsqueeze(0)
+            return x.unsqueeze(0), last.transpose(0, 1).unsqueeze(0)
         K, N, T, _ = inputs.shape
         H = self.hidden_size
-        x, lasts = inputs, []
+        x, lasts, states = inputs, [], []
         for i, h in enumerate(hidden.unbind(2)):
             w_ih, w_hh, b_ih, b_hh = self._layer(i)
             gates_x = torch.baddbmm(b_ih.unsqueeze(1), x.reshape(K, N * T, -1), w_ih.transpose(1, 2))
@@ -238,7 +249,8 @@ class EnsembleGRU(nn.Module):
                 steps.append(h)
             x = torch.stack(steps, 2)
             lasts.append(h)
-        return x, torch.stack(lasts, 2)
+            states.append(x)
+        return x, torch.stack(states if every_step else lasts, 2 + every_step)
 
 
 class PolicyEncoder(nn.Module):
@@ -256,8 +268,9 @@ class PolicyEncoder(nn.Module):
         self.norm = EnsembleLayerNorm(hidden_size, ensemble_size)
         self.output_layer = EnsembleLinear(hidden_size, embedding_size, ensemble_size)
 
-    def forward(self, inputs: torch.Tensor, hidden: torch.Tensor):
-        """inputs ``[K, N, T, in_dim]``, hidden ``[K, N, layers, H]`` -> z ``[K, N, T, E]``, last hidden."""
+    def forward(self, inputs: torch.Tensor, hidden: torch.Tensor, every_step: bool = False):
+        """inputs ``[K, N, T, in_dim]``, hidden ``[K, N, layers, H]`` -> z ``[K, N, T, E]``, last
+        hidden (``every_step``: every step's, as :class:`EnsembleGRU`)."""
         e = F.silu(self.input_layer(inputs))
-        g, last = self.gru(e, hidden)
+        g, last = self.gru(e, hidden, every_step)
         return self.output_layer(self.norm(e + g)), last

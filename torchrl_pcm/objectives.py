@@ -12,6 +12,8 @@ from torchrl.objectives import LossModule
 from torchrl_pcm.keys import EMBEDDING, HIDDEN, IS_INIT, MASK, VALID_NEXT
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
+ROLLOUT_ENCODERS = ("data", "predicted")
+
 
 class PCMLoss(LossModule):
     """Negative log-likelihood of the dynamics plus ``lambda`` times the decoder's action NLL.
@@ -31,9 +33,13 @@ class PCMLoss(LossModule):
             predictions ``2..k`` steps ahead from every step of the chunk, each step fed the
             model's previous predicted state and the data's action, with the gradient through
             the chain (against compounding error; ``1``, the default and the paper's: one-step
-            only). The policy embedding of those steps is the teacher-forced one (read from
-            the real history). ``loss_rollout`` is the squared error in normalised units,
-            averaged over the steps ``2..k`` and over each one's usable targets.
+            only). ``loss_rollout`` is the squared error in normalised units, averaged over the
+            steps ``2..k`` and over each one's usable targets.
+        rollout_encoder: PCM: the policy embedding of those chains' steps. ``"data"`` (default):
+            the teacher-forced one, read from the real history. ``"predicted"``: the encoder
+            branches off the real history at the chain's start and reads the chain's own
+            predicted states, as in an imagined rollout, so the gradient reaches how the
+            encoder reads the model's errors (one encoder step per chain step).
         rollout_weight: weight of ``loss_rollout``.
         rollout_stride: start the open-loop chains at every ``rollout_stride``-th step of the
             chunk only (``0, s, 2s, ...``; neighbouring chains overlap nearly step for step),
@@ -120,6 +126,7 @@ class PCMLoss(LossModule):
         action_stride: int = 1,
         input_noise: float = 0.0,
         condition_on_policy: bool = True,
+        rollout_encoder: str = "data",
     ):
         super().__init__()
         if dynamics_loss not in ("nll", "mse"):
@@ -132,6 +139,8 @@ class PCMLoss(LossModule):
             raise ValueError(f"rollout_stride must be >= 1 (1: a chain from every step), got {rollout_stride}")
         if action_stride < 1:
             raise ValueError(f"action_stride must be >= 1 (1: decode every step), got {action_stride}")
+        if rollout_encoder not in ROLLOUT_ENCODERS:
+            raise ValueError(f"rollout_encoder must be one of {ROLLOUT_ENCODERS}, got {rollout_encoder!r}")
         if not input_noise >= 0:
             raise ValueError(f"input_noise must be >= 0 (0: none), got {input_noise}")
         # stored as a plain attribute: LossModule's convert_to_functional is not needed here
@@ -147,6 +156,7 @@ class PCMLoss(LossModule):
         self.action_stride = action_stride
         self.input_noise = input_noise
         self.condition_on_policy = condition_on_policy
+        self.rollout_encoder = rollout_encoder
 
     @property
     def in_keys(self):
@@ -176,7 +186,8 @@ class PCMLoss(LossModule):
         dyn_mask = mask if valid_next is None else mask & valid_next.reshape(mask.shape).bool()
 
         conditioned = model.policy_conditioned and self.condition_on_policy
-        state = reset = None
+        state = reset = states = None
+        branch = conditioned and self.rollout_steps > 1 and self.rollout_encoder == "predicted"
         if conditioned and k.hidden in tensordict.keys(True):
             time_dim = obs.ndim - 2
             state = TensorDict({"hidden": tensordict.get(k.hidden).select(time_dim, 0),
@@ -186,6 +197,9 @@ class PCMLoss(LossModule):
                 reset = tensordict.get(k.is_init).reshape(steps).select(time_dim, 0)
         if model.policy_conditioned and not conditioned:  # warm-up: the start embedding at every step
             embeddings, last_state = model.initial_state(steps).get("embedding").detach(), None
+        elif branch:  # the chains need the encoder's whole state at every step
+            states, last_state = model.sequence(obs, action, state, reset, every_step=True)
+            embeddings = states.get("embedding")
         else:
             embeddings, last_state = model.sequence(obs, action, state, reset)
         dyn_obs = obs  # what the dynamics read: with input noise, a perturbed copy
@@ -208,7 +222,7 @@ class PCMLoss(LossModule):
         if self.rollout_steps > 1:
             next_obs, reward = tensordict.get(k.next_observation), tensordict.get(k.reward)
             chain = _open_loop_errors(model, dyn_obs, action, embeddings, pred.loc, next_obs, reward, dyn_mask,
-                                      self.rollout_steps, self.rollout_stride)
+                                      self.rollout_steps, self.rollout_stride, states)
             totals = torch.cat([totals, torch.stack([_member_totals(w, K) for _, w in chain])])
         if self.count_reducer is not None:
             totals = self.count_reducer(totals)
@@ -255,12 +269,14 @@ class PCMLoss(LossModule):
 
 
 def _open_loop_errors(model, obs, action, embeddings, loc, next_obs, reward, usable, steps: int,
-                      stride: int = 1) -> list:
+                      stride: int = 1, states=None) -> list:
     """``[(squared error [*B, n_j], weight)]`` of the predictions ``j = 2..steps`` steps ahead,
     from the chunk's steps ``0, stride, 2 * stride, ...`` (the ``n_j`` of them that have ``j``
     steps left in the chunk), each fed the previous predicted state (normalised units, as the
     one-step target). A chain stops where a target is unusable (padding, an unknown next
-    observation), since its next input would be unknown."""
+    observation), since its next input would be unknown. With ``states`` (the encoder state at
+    every step, ``[*B, T]``) the chains' embeddings come from the encoder reading the chain's
+    predicted states from its start on; otherwise they are ``embeddings``, the real history's."""
     time, length = obs.ndim - 2, obs.shape[obs.ndim - 2]
 
     def ahead(x, j):  # the real step j after each chain's start, for the chains that reach it
@@ -268,16 +284,23 @@ def _open_loop_errors(model, obs, action, embeddings, loc, next_obs, reward, usa
 
     predicted, _ = model.denormalize_targets(ahead(obs, 0), ahead(loc, 0))  # one step ahead
     alive = ahead(usable, 0).to(obs.dtype)
-    out = []
-    for j in range(1, min(steps, length)):  # the (j + 1)-step prediction from t reads predicted s_{t+j}
+    encoder = None if states is None else ahead(states, 1)  # has read the real (s_t, a_t) of its start
+    out, last = [], min(steps, length) - 1
+    for j in range(1, last + 1):  # the (j + 1)-step prediction from t reads predicted s_{t+j}
         chains = len(range(0, length - j, stride))
         predicted = predicted.narrow(time, 0, chains)
         alive = alive.narrow(time, 0, chains) * ahead(usable, j).to(obs.dtype)
-        emb = None if embeddings is None else ahead(embeddings, j)
+        if encoder is not None:
+            encoder = encoder[(slice(None),) * time + (slice(chains),)]
+            emb = encoder.get("embedding")
+        else:
+            emb = None if embeddings is None else ahead(embeddings, j)
         pred = model.predict(predicted, ahead(action, j), emb)
         target = model.normalize_targets(predicted, ahead(next_obs, j), ahead(reward, j))
         target = torch.where(alive.bool().unsqueeze(-1), target, torch.zeros_like(target))
         out.append(((pred.loc - target).pow(2).mean(-1), alive))
+        if encoder is not None and j < last:  # the encoder reads predicted s_{t+j} and the data's a_{t+j}
+            encoder = model.advance(encoder, predicted, ahead(action, j))
         predicted, _ = model.denormalize_targets(predicted, pred.loc)
     return out
 

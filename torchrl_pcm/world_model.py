@@ -205,7 +205,7 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
         )
 
     def sequence(self, obs: torch.Tensor, action: torch.Tensor, state: TensorDictBase | None = None,
-                 reset: torch.Tensor | None = None):
+                 reset: torch.Tensor | None = None, every_step: bool = False):
         """Embeddings for a chunk ``[B, T]`` and the state after it (truncated BPTT / training).
 
         Args:
@@ -215,6 +215,11 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
                 chunk starts its episodes.
             reset: bool ``[*B]``: the rows whose chunk starts an episode (they start from
                 :meth:`initial_state`, whatever ``state`` holds).
+
+            every_step: return every step's encoder state instead of only its embedding: a
+                TensorDict ``[*B, T]`` whose ``"hidden"`` at ``t`` has read the steps before
+                ``t`` and gives ``"embedding"`` ``t`` (the layout of the ``"pcm"`` entries of a
+                rollout), e.g. to branch imagined chains off the real history.
 
         Returns:
             ``(embeddings [*B, T, E], state after the chunk)``; ``(None, None)`` for PAM.
@@ -227,11 +232,18 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
             state = self.initial_state(batch)
         elif reset is not None:
             state = torch.where(reset.reshape(batch), self.initial_state(batch), state)
-        z, last = self.encoder(layout.pack(self.encoder_inputs(obs, action), 2),
-                               layout.pack(state.get("hidden"), 2))
+        z, hidden = self.encoder(layout.pack(self.encoder_inputs(obs, action), 2),
+                                 layout.pack(state.get("hidden"), 2), every_step)
         z = layout.unpack(z, 2)
         embeddings = torch.cat([state.get("embedding").unsqueeze(-2), z[..., :-1, :]], dim=-2)
-        return embeddings, TensorDict({"hidden": layout.unpack(last, 2), "embedding": z[..., -1, :]},
+        if every_step:  # [*B, T, layers, H] after each step: shift by one, as the embeddings
+            hidden = layout.unpack(hidden, 3)
+            last = TensorDict({"hidden": hidden[..., -1, :, :], "embedding": z[..., -1, :]},
+                              batch_size=batch, device=obs.device)
+            hidden = torch.cat([state.get("hidden").unsqueeze(-3), hidden[..., :-1, :, :]], dim=-3)
+            return TensorDict({"hidden": hidden, "embedding": embeddings},
+                              batch_size=obs.shape[:-1], device=obs.device), last
+        return embeddings, TensorDict({"hidden": layout.unpack(hidden, 2), "embedding": z[..., -1, :]},
                                       batch_size=batch, device=obs.device)
 
     # ------------------------------------------------------------------ dynamics / decoder

@@ -176,6 +176,12 @@ def cmd_true_value(args) -> None:
     _write_json(args.json, {name: r.to_dict() for name, r in results.items()})
 
 
+def _batch_flags(args) -> dict:
+    """The flags of the parser's batch group (``_add_batch_args``): train and benchmark pass them on."""
+    return {name: getattr(args, name) for name in ("batch_episodes", "chunk_len", "batch_composition", "lr_schedule",
+            "rollout_steps", "rollout_stride", "rollout_encoder", "action_stride", "encoder_warmup", "input_noise")}
+
+
 def cmd_train(args) -> None:
     import torch
 
@@ -209,13 +215,10 @@ def _train(args, run_dir: Path, ctx) -> None:
     dataset = TrajectoryDataset.load(args.data, mmap=args.mmap)
     logger = None if args.logger == "none" else args.logger
     overrides = {k: v for k, v in dict(
-        max_updates=args.max_updates, seed=args.seed, lr=args.lr, batch_episodes=args.batch_episodes,
-        chunk_len=args.chunk_len, max_time_s=args.max_time, eval_every=args.eval_every,
-        patience=args.patience, action_weight=args.action_weight, checkpoint_every=args.checkpoint_every,
+        max_updates=args.max_updates, seed=args.seed, lr=args.lr, max_time_s=args.max_time,
+        eval_every=args.eval_every, patience=args.patience, action_weight=args.action_weight, checkpoint_every=args.checkpoint_every,
         num_elites=args.num_elites, bootstrap=args.bootstrap or None, selection_metric=args.selection_metric,
-        distributed_sampling=args.distributed_sampling, batch_composition=args.batch_composition,
-        lr_schedule=args.lr_schedule, rollout_steps=args.rollout_steps, rollout_stride=args.rollout_stride,
-        action_stride=args.action_stride, encoder_warmup=args.encoder_warmup, input_noise=args.input_noise,
+        distributed_sampling=args.distributed_sampling, **_batch_flags(args),
     ).items() if v is not None}
     progress = not args.quiet and main
     if args.resume:
@@ -379,18 +382,14 @@ def cmd_benchmark(args) -> None:
         max_updates=args.max_updates, max_time_s=args.max_time_s, action_weight=args.action_weight,
         num_rollouts=args.num_rollouts, eval_max_steps=args.eval_max_steps, gamma=args.gamma,
         fqe_steps=args.fqe_steps, fqe_grid=args.fqe_grid, ensemble_size=args.ensemble_size, bootstrap=args.bootstrap,
-        member_sampling=args.member_sampling,
-        selection_metric=args.selection_metric, batch_composition=args.batch_composition,
-        lr_schedule=args.lr_schedule, rollout_steps=args.rollout_steps, rollout_stride=args.rollout_stride,
-        action_stride=args.action_stride, encoder_warmup=args.encoder_warmup, input_noise=args.input_noise,
-        batch_episodes=args.batch_episodes, chunk_len=args.chunk_len, out_dir=args.out, reuse_dir=args.reuse,
+        member_sampling=args.member_sampling, selection_metric=args.selection_metric, out_dir=args.out,
+        reuse_dir=args.reuse, **_batch_flags(args),
     )
     # None: not given (0 and 0.0 are values, e.g. --action-weight 0)
     overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in fields.items() if v is not None}
     if args.preset is None and not (args.behaviour and args.targets):
         raise ValueError("give --preset NAME, or --behaviour SPEC... and --targets SPEC...")
-    model = preset(args.preset).model if args.preset else dict(CPU_MODEL)
-    model = {} if args.paper_size else dict(model)
+    model = {} if args.paper_size else dict(preset(args.preset).model if args.preset else CPU_MODEL)
     if args.embedding_size is not None:
         model["embedding_size"] = args.embedding_size
     overrides.update(model=model, progress=not args.quiet)

@@ -84,6 +84,7 @@ def _add_policy_args(p, help_: str) -> None:
 def _add_batch_args(p) -> None:
     """How batches are made and their shape, the learning-rate schedule and the loss's horizon:
     ``train`` and ``benchmark``."""
+    from torchrl_pcm.objectives import ROLLOUT_ENCODERS
     from torchrl_pcm.training.config import BATCH_COMPOSITIONS, LR_SCHEDULES, TrainingConfig
 
     p.add_argument("--batch-episodes", type=int, default=None,
@@ -102,6 +103,9 @@ def _add_batch_args(p) -> None:
     p.add_argument("--rollout-stride", type=int, default=None, metavar="S",
                    help="start those open-loop chains at every S-th step of a chunk only "
                         f"(default {TrainingConfig.rollout_stride}: from every step)")
+    p.add_argument("--rollout-encoder", choices=ROLLOUT_ENCODERS, default=None,
+                   help="PCM: the embedding those chains read: teacher-forced from the data, or the encoder "
+                        f"reading the chain's predicted states (default {TrainingConfig.rollout_encoder})")
     p.add_argument("--action-stride", type=int, default=None, metavar="S",
                    help="score the decoder's action reconstruction at every S-th step of a chunk only "
                         f"(default {TrainingConfig.action_stride}; 1: every step, as the paper)")

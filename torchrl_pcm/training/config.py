@@ -7,6 +7,8 @@ import math
 
 from torchrl.record.loggers import Logger
 
+from torchrl_pcm.objectives import ROLLOUT_ENCODERS
+
 __all__ = ["TrainingConfig"]
 
 _LOGGERS = (None, "csv", "wandb", "tensorboard", "mlflow")
@@ -49,6 +51,9 @@ class TrainingConfig:
             ``action_stride=s`` scores the action reconstruction at every ``s``-th step only
             (default 4: the holdout error per update is unchanged at 0.8x the CPU time, see
             docs/benchmarks.md; 1: every step, as the paper).
+        rollout_encoder: PCM with ``rollout_steps > 1``: the embedding the open-loop chains read,
+            ``"data"`` (default: teacher-forced) or ``"predicted"`` (the encoder reads the chain's
+            own predicted states, as in an imagined rollout; ``PCMLoss(rollout_encoder=)``).
         input_noise: ``sigma``: the dynamics train on observations perturbed by Gaussian noise
             of ``sigma`` data stds, scored against the real next observation, so the model
             learns to pull drifting imagined states back to the data (``PCMLoss(input_noise=)``);
@@ -120,6 +125,7 @@ class TrainingConfig:
     rollout_steps: int = 1
     rollout_weight: float = 1.0
     rollout_stride: int = 1
+    rollout_encoder: str = "data"
     action_stride: int = 4
     input_noise: float = 0.0
     checkpoint_every: int = 1000
@@ -185,6 +191,9 @@ class TrainingConfig:
         if self.batch_composition not in BATCH_COMPOSITIONS:
             raise ValueError(f"TrainingConfig.batch_composition must be one of {BATCH_COMPOSITIONS}, "
                              f"got {self.batch_composition!r}")
+        if self.rollout_encoder not in ROLLOUT_ENCODERS:
+            raise ValueError(f"TrainingConfig.rollout_encoder must be one of {ROLLOUT_ENCODERS}, "
+                             f"got {self.rollout_encoder!r}")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"TrainingConfig.lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
         w = self.encoder_warmup

@@ -159,6 +159,7 @@ class WorldModelTrainer(HoldoutMixin, CheckpointMixin):
         return PCMLoss(self.model, action_weight=c.action_weight, dynamics_loss=c.dynamics_loss,
                        rollout_steps=c.rollout_steps if rollout_steps is None else rollout_steps,
                        rollout_weight=c.rollout_weight, rollout_stride=c.rollout_stride,
+                       rollout_encoder=c.rollout_encoder,
                        action_stride=c.action_stride, input_noise=c.input_noise, count_reducer=count_reducer)
 
     def _is_main(self) -> bool:
