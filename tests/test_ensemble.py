@@ -103,12 +103,13 @@ def test_loss_and_gradients_of_each_member_are_those_of_the_separate_model():
                                        rtol=1e-4, atol=1e-5, msg=name)
 
 
-def test_each_members_open_loop_error_is_that_of_the_separate_model():
+@pytest.mark.parametrize("rollout_encoder", ["data", "predicted"])
+def test_each_members_open_loop_error_is_that_of_the_separate_model(rollout_encoder):
     model = ensemble().eval()
     data = chunk(3, K)
-    chains = PCMLoss(model, rollout_steps=3)(data)["member_rollout_mse"]
-    separate = [PCMLoss(model.select_members([k]).eval(), rollout_steps=3)(data[k])["member_rollout_mse"]
-                for k in range(K)]
+    kw = dict(rollout_steps=4, rollout_stride=2, rollout_encoder=rollout_encoder)
+    chains = PCMLoss(model, **kw)(data)["member_rollout_mse"]
+    separate = [PCMLoss(model.select_members([k]).eval(), **kw)(data[k])["member_rollout_mse"] for k in range(K)]
     torch.testing.assert_close(chains, torch.cat(separate), rtol=0, atol=ATOL)
     assert len(set(chains.tolist())) == K  # the members differ
 

@@ -216,9 +216,9 @@ def _train(args, run_dir: Path, ctx) -> None:
     logger = None if args.logger == "none" else args.logger
     overrides = {k: v for k, v in dict(
         max_updates=args.max_updates, seed=args.seed, lr=args.lr, max_time_s=args.max_time,
-        eval_every=args.eval_every, patience=args.patience, action_weight=args.action_weight, checkpoint_every=args.checkpoint_every,
-        num_elites=args.num_elites, bootstrap=args.bootstrap or None, selection_metric=args.selection_metric,
-        distributed_sampling=args.distributed_sampling, **_batch_flags(args),
+        eval_every=args.eval_every, patience=args.patience, action_weight=args.action_weight,
+        checkpoint_every=args.checkpoint_every, num_elites=args.num_elites, bootstrap=args.bootstrap or None,
+        selection_metric=args.selection_metric, distributed_sampling=args.distributed_sampling, **_batch_flags(args),
     ).items() if v is not None}
     progress = not args.quiet and main
     if args.resume:
