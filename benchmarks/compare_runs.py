@@ -72,7 +72,7 @@ def plot(records: list[dict], path: Path) -> None:
     for i, r in enumerate(r for r in records if r["method"] != "FQE"):  # FQE's diverged fits are off any scale
         marker = "o" if r["method"] == "PCM" else "s"
         ax.errorbar(np.mean(r["cpu_s"]), np.mean(r["error"]), xerr=sd(r["cpu_s"]), yerr=sd(r["error"]),
-                    fmt=marker, color=f"C{i}", capsize=3, label=f"{r['method']} {r['updates']} updates")
+                    fmt=marker, color=f"C{i}", capsize=3, label=f"{r['run']} ({r['method']}, {r['updates']} updates)")
         ax.scatter(r["cpu_s"], r["error"], marker=marker, color=f"C{i}", s=12, alpha=0.5)
     ax.set(xlabel="training CPU-s per model", ylabel="normalised abs. error (targets)", ylim=(0, None))
     ax.legend(fontsize=8)
