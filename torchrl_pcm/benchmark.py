@@ -195,9 +195,8 @@ class BenchmarkConfig:
         return TrainingConfig(
             bootstrap=self.bootstrap, selection_metric=self.selection_metric,
             batch_composition=self.batch_composition, lr_schedule=self.lr_schedule,
-            rollout_steps=self.rollout_steps, rollout_stride=self.rollout_stride,
-            rollout_encoder=self.rollout_encoder, action_stride=self.action_stride,
-            encoder_warmup=self.encoder_warmup, input_noise=self.input_noise,
+            rollout_steps=self.rollout_steps, rollout_stride=self.rollout_stride, rollout_encoder=self.rollout_encoder,
+            action_stride=self.action_stride, encoder_warmup=self.encoder_warmup, input_noise=self.input_noise,
             max_updates=self.max_updates, max_time_s=self.max_time_s, seed=seed,
             batch_episodes=self.batch_episodes, chunk_len=self.chunk_len, lr=self.lr,
             action_weight=self.action_weight if kind == "PCM" else 0.0,

@@ -215,11 +215,9 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
                 chunk starts its episodes.
             reset: bool ``[*B]``: the rows whose chunk starts an episode (they start from
                 :meth:`initial_state`, whatever ``state`` holds).
-
-            every_step: return every step's encoder state instead of only its embedding: a
-                TensorDict ``[*B, T]`` whose ``"hidden"`` at ``t`` has read the steps before
-                ``t`` and gives ``"embedding"`` ``t`` (the layout of the ``"pcm"`` entries of a
-                rollout), e.g. to branch imagined chains off the real history.
+            every_step: give every step's encoder state in place of the embeddings: a TensorDict
+                ``[*B, T]`` whose ``"hidden"`` at ``t`` has read the steps before ``t`` and gives
+                ``"embedding"`` ``t``, e.g. to branch imagined chains off the real history.
 
         Returns:
             ``(embeddings [*B, T, E], state after the chunk)``; ``(None, None)`` for PAM.
@@ -234,17 +232,14 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
             state = torch.where(reset.reshape(batch), self.initial_state(batch), state)
         z, hidden = self.encoder(layout.pack(self.encoder_inputs(obs, action), 2),
                                  layout.pack(state.get("hidden"), 2), every_step)
-        z = layout.unpack(z, 2)
+        z, hidden = layout.unpack(z, 2), layout.unpack(hidden, 2 + every_step)
         embeddings = torch.cat([state.get("embedding").unsqueeze(-2), z[..., :-1, :]], dim=-2)
-        if every_step:  # [*B, T, layers, H] after each step: shift by one, as the embeddings
-            hidden = layout.unpack(hidden, 3)
-            last = TensorDict({"hidden": hidden[..., -1, :, :], "embedding": z[..., -1, :]},
-                              batch_size=batch, device=obs.device)
-            hidden = torch.cat([state.get("hidden").unsqueeze(-3), hidden[..., :-1, :, :]], dim=-3)
-            return TensorDict({"hidden": hidden, "embedding": embeddings},
-                              batch_size=obs.shape[:-1], device=obs.device), last
-        return embeddings, TensorDict({"hidden": layout.unpack(hidden, 2), "embedding": z[..., -1, :]},
-                                      batch_size=batch, device=obs.device)
+        last = TensorDict({"hidden": hidden[..., -1, :, :] if every_step else hidden, "embedding": z[..., -1, :]},
+                          batch_size=batch, device=obs.device)
+        if not every_step:
+            return embeddings, last
+        hidden = torch.cat([state.get("hidden").unsqueeze(-3), hidden[..., :-1, :, :]], dim=-3)  # shifted, as z
+        return TensorDict({"hidden": hidden, "embedding": embeddings}, obs.shape[:-1], device=obs.device), last
 
     # ------------------------------------------------------------------ dynamics / decoder
     def predict(self, obs: torch.Tensor, action: torch.Tensor, embedding: torch.Tensor | None,
@@ -392,11 +387,8 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
             >>> PolicyConditionedWorldModel.load(path).config == model.config
             True
         """
-        payload = read_checkpoint(path)
-        model = cls.from_checkpoint_dict(payload, source=str(path))
-        if map_location is not None:
-            model = model.to(map_location)
-        return model
+        model = cls.from_checkpoint_dict(read_checkpoint(path), source=str(path))
+        return model if map_location is None else model.to(map_location)
 
 
 def _as_vector(value, dim: int, name: str) -> torch.Tensor:
