@@ -291,7 +291,7 @@ def _open_loop_errors(model, obs, action, embeddings, loc, next_obs, reward, usa
         predicted = predicted.narrow(time, 0, chains)
         alive = alive.narrow(time, 0, chains) * ahead(usable, j).to(obs.dtype)
         if encoder is not None:
-            encoder = encoder[(slice(None),) * time + (slice(chains),)]
+            encoder = encoder.narrow(time, 0, chains)
             emb = encoder.get("embedding")
         else:
             emb = None if embeddings is None else ahead(embeddings, j)
