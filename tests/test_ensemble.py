@@ -103,7 +103,7 @@ def test_loss_and_gradients_of_each_member_are_those_of_the_separate_model():
                                        rtol=1e-4, atol=1e-5, msg=name)
 
 
-@pytest.mark.parametrize("rollout_encoder", ["data", "predicted"])
+@pytest.mark.parametrize("rollout_encoder", ["data", "predicted", "predicted_fixed"])
 def test_each_members_open_loop_error_is_that_of_the_separate_model(rollout_encoder):
     model = ensemble().eval()
     data = chunk(3, K)

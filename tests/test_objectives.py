@@ -214,11 +214,11 @@ def test_open_loop_loss_matches_feeding_the_model_its_own_predictions(policy_con
     assert not torch.allclose(strided, open_loop_by_hand(model, td, 4))
 
 
-def imagined_chains_by_hand(model, td, steps, stride=1):
+def imagined_chains_by_hand(model, td, steps, stride=1, fixed_encoder=False):
     """The multi-step term as imagined rollouts: from every ``stride``-th start t, the encoder
     state that has read the real history before ``s_t``, then the model's own step
     (:meth:`predict_step`, as ``PCMEnv``) fed the data's actions, its encoder reading the
-    predicted states."""
+    predicted states (``fixed_encoder``: each encoder state a constant)."""
     obs, act = td["observation"], td["action"]
     nxt, rew = td["next", "observation"], td["next", "reward"]
     B, T = obs.shape[:2]
@@ -228,6 +228,7 @@ def imagined_chains_by_hand(model, td, steps, stride=1):
             state = model.initial_state(()) if t == 0 else model.sequence(obs[b, :t], act[b, :t])[1]
             s, _, state = model.predict_step(obs[b, t], act[b, t], state)[:3]  # reads the real s_t
             for u in range(t + 1, min(t + steps, T)):  # the (u - t + 1)-step prediction
+                state = state.detach() if fixed_encoder else state
                 s_next, r, state = model.predict_step(s, act[b, u], state)[:3]
                 loc = model.normalize_targets(s, s_next, r)
                 per_horizon[u - t + 1].append((loc - model.normalize_targets(s, nxt[b, u], rew[b, u])).pow(2).mean())
@@ -251,6 +252,25 @@ def test_open_loop_chains_can_run_the_encoder_on_their_own_predicted_states():
     pam = make_model(policy_conditioned=False)  # PAM has no encoder: the option changes nothing
     torch.testing.assert_close(PCMLoss(pam, rollout_steps=3, rollout_encoder="predicted")(td)["loss_rollout"],
                                PCMLoss(pam, rollout_steps=3)(td)["loss_rollout"])
+
+
+def test_predicted_fixed_chains_read_the_same_embeddings_but_only_the_dynamics_learn_from_them():
+    model = make_model()
+    td = chunk(B=2, T=7)
+    fixed = PCMLoss(model, rollout_steps=4, rollout_stride=2, rollout_encoder="predicted_fixed")(td)
+    trained = PCMLoss(model, rollout_steps=4, rollout_stride=2, rollout_encoder="predicted")(td)
+    torch.testing.assert_close(fixed["loss_rollout"], trained["loss_rollout"])  # the same forward pass
+    by_hand = imagined_chains_by_hand(model, td, 4, stride=2, fixed_encoder=True)
+    torch.testing.assert_close(fixed["loss_rollout"], by_hand)
+    params = dict(model.named_parameters())
+    got = torch.autograd.grad(fixed["loss_rollout"], list(params.values()), allow_unused=True)
+    want = torch.autograd.grad(by_hand, list(params.values()), allow_unused=True)
+    for name, g, w in zip(params, got, want):
+        torch.testing.assert_close(g, w, msg=name)
+    # the encoder learns from the chains only through the real history's embedding at each start
+    weight = params["encoder.input_layer.weight"]
+    through_predictions = torch.autograd.grad(trained["loss_rollout"], weight)[0]
+    assert not torch.allclose(got[list(params).index("encoder.input_layer.weight")], through_predictions)
 
 
 def test_open_loop_loss_ignores_unknown_next_observations_and_keeps_gradients_finite():

@@ -12,7 +12,7 @@ from torchrl.objectives import LossModule
 from torchrl_pcm.keys import EMBEDDING, HIDDEN, IS_INIT, MASK, VALID_NEXT
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
-ROLLOUT_ENCODERS = ("data", "predicted")
+ROLLOUT_ENCODERS = ("data", "predicted", "predicted_fixed")
 
 
 class PCMLoss(LossModule):
@@ -40,6 +40,10 @@ class PCMLoss(LossModule):
             branches off the real history at the chain's start and reads the chain's own
             predicted states, as in an imagined rollout, so the gradient reaches how the
             encoder reads the model's errors (one encoder step per chain step).
+            ``"predicted_fixed"``: the same embeddings, but those read from predicted states
+            are constants to the loss: the dynamics learn to act on the embeddings an imagined
+            rollout gives them, and the encoder cannot learn to correct the model's errors (it
+            learns from the chains only through the real history's embedding at each start).
         rollout_weight: weight of ``loss_rollout``.
         rollout_stride: start the open-loop chains at every ``rollout_stride``-th step of the
             chunk only (``0, s, 2s, ...``; neighbouring chains overlap nearly step for step),
@@ -187,7 +191,7 @@ class PCMLoss(LossModule):
 
         conditioned = model.policy_conditioned and self.condition_on_policy
         state = reset = states = None
-        branch = conditioned and self.rollout_steps > 1 and self.rollout_encoder == "predicted"
+        branch = conditioned and self.rollout_steps > 1 and self.rollout_encoder != "data"
         if conditioned and k.hidden in tensordict.keys(True):
             time_dim = obs.ndim - 2
             state = TensorDict({"hidden": tensordict.get(k.hidden).select(time_dim, 0),
@@ -222,7 +226,8 @@ class PCMLoss(LossModule):
         if self.rollout_steps > 1:
             next_obs, reward = tensordict.get(k.next_observation), tensordict.get(k.reward)
             chain = _open_loop_errors(model, dyn_obs, action, embeddings, pred.loc, next_obs, reward, dyn_mask,
-                                      self.rollout_steps, self.rollout_stride, states)
+                                      self.rollout_steps, self.rollout_stride, states,
+                                      train_encoder=self.rollout_encoder == "predicted")
             totals = torch.cat([totals, torch.stack([_member_totals(w, K) for _, w in chain])])
         if self.count_reducer is not None:
             totals = self.count_reducer(totals)
@@ -269,14 +274,15 @@ class PCMLoss(LossModule):
 
 
 def _open_loop_errors(model, obs, action, embeddings, loc, next_obs, reward, usable, steps: int,
-                      stride: int = 1, states=None) -> list:
+                      stride: int = 1, states=None, train_encoder: bool = True) -> list:
     """``[(squared error [*B, n_j], weight)]`` of the predictions ``j = 2..steps`` steps ahead,
     from the chunk's steps ``0, stride, 2 * stride, ...`` (the ``n_j`` of them that have ``j``
     steps left in the chunk), each fed the previous predicted state (normalised units, as the
     one-step target). A chain stops where a target is unusable (padding, an unknown next
     observation), since its next input would be unknown. With ``states`` (the encoder state at
     every step, ``[*B, T]``) the chains' embeddings come from the encoder reading the chain's
-    predicted states from its start on; otherwise they are ``embeddings``, the real history's."""
+    predicted states from its start on (as constants, unless ``train_encoder``); otherwise they
+    are ``embeddings``, the real history's."""
     time, length = obs.ndim - 2, obs.shape[obs.ndim - 2]
 
     def ahead(x, j):  # the real step j after each chain's start, for the chains that reach it
@@ -285,6 +291,8 @@ def _open_loop_errors(model, obs, action, embeddings, loc, next_obs, reward, usa
     predicted, _ = model.denormalize_targets(ahead(obs, 0), ahead(loc, 0))  # one step ahead
     alive = ahead(usable, 0).to(obs.dtype)
     encoder = None if states is None else ahead(states, 1)  # has read the real (s_t, a_t) of its start
+    if encoder is not None and not train_encoder:
+        encoder = encoder.detach()
     out, last = [], min(steps, length) - 1
     for j in range(1, last + 1):  # the (j + 1)-step prediction from t reads predicted s_{t+j}
         chains = len(range(0, length - j, stride))
@@ -300,7 +308,8 @@ def _open_loop_errors(model, obs, action, embeddings, loc, next_obs, reward, usa
         target = torch.where(alive.bool().unsqueeze(-1), target, torch.zeros_like(target))
         out.append(((pred.loc - target).pow(2).mean(-1), alive))
         if encoder is not None and j < last:  # the encoder reads predicted s_{t+j} and the data's a_{t+j}
-            encoder = model.advance(encoder, predicted, ahead(action, j))
+            with torch.set_grad_enabled(train_encoder and torch.is_grad_enabled()):
+                encoder = model.advance(encoder, predicted, ahead(action, j))
         predicted, _ = model.denormalize_targets(predicted, pred.loc)
     return out
 

@@ -105,7 +105,8 @@ def _add_batch_args(p) -> None:
                         f"(default {TrainingConfig.rollout_stride}: from every step)")
     p.add_argument("--rollout-encoder", choices=ROLLOUT_ENCODERS, default=None,
                    help="PCM: the embedding those chains read: teacher-forced from the data, or the encoder "
-                        f"reading the chain's predicted states (default {TrainingConfig.rollout_encoder})")
+                        "reading the chain's predicted states (predicted_fixed: as constants, so only the dynamics "
+                        f"learn from them) (default {TrainingConfig.rollout_encoder})")
     p.add_argument("--action-stride", type=int, default=None, metavar="S",
                    help="score the decoder's action reconstruction at every S-th step of a chunk only "
                         f"(default {TrainingConfig.action_stride}; 1: every step, as the paper)")

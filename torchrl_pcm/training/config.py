@@ -52,8 +52,9 @@ class TrainingConfig:
             (default 4: the holdout error per update is unchanged at 0.8x the CPU time, see
             docs/benchmarks.md; 1: every step, as the paper).
         rollout_encoder: PCM with ``rollout_steps > 1``: the embedding the open-loop chains read,
-            ``"data"`` (default: teacher-forced) or ``"predicted"`` (the encoder reads the chain's
-            own predicted states, as in an imagined rollout; ``PCMLoss(rollout_encoder=)``).
+            ``"data"`` (default: teacher-forced), ``"predicted"`` (the encoder reads the chain's
+            own predicted states, as in an imagined rollout) or ``"predicted_fixed"`` (those
+            embeddings, as constants: only the dynamics learn from them); ``PCMLoss(rollout_encoder=)``.
         input_noise: ``sigma``: the dynamics train on observations perturbed by Gaussian noise
             of ``sigma`` data stds, scored against the real next observation, so the model
             learns to pull drifting imagined states back to the data (``PCMLoss(input_noise=)``);
