@@ -112,3 +112,25 @@ def test_benchmark_data_from_a_sac_run_is_keyed_by_its_settings(tmp_path):
                    "frames_per_batch": 60}
     assert benchmark_store.load_or_collect(c, Path(c.out_dir), {}, logs.append).num_episodes == ds.num_episodes
     assert logs == [f"reusing dataset from {tmp_path / 'data'}"]
+
+
+def test_snapshots_are_the_actors_that_collected_each_batch(tmp_path):
+    """Each batch's actions are likeliest under the snapshot saved for it (a learning rate high
+    enough that the actor changes clearly between batches); the run's data is unchanged."""
+    from torchrl_pcm.data.sac_run import sac_actor
+
+    settings = {**PENDULUM, "lr": 1e-2}
+    run = collect_sac_run("Pendulum-v1", snapshot_dir=tmp_path, **settings)
+    assert (run == collect_sac_run("Pendulum-v1", **settings)).all()
+    files = sorted(tmp_path.glob("*.pt"))
+    assert [f.name for f in files] == [f"batch_{k:04d}.pt" for k in range(4)]
+    actor = sac_actor("Pendulum-v1", hidden=PENDULUM["hidden"])
+    batch = PENDULUM["frames_per_batch"]
+    likelihood = torch.zeros(3, len(files))  # batches 1-3 (batch 0 is uniform) under each snapshot
+    with torch.no_grad():
+        for j, f in enumerate(files):
+            actor.load_state_dict(torch.load(f, weights_only=True))
+            for k in (1, 2, 3):
+                rows = run[k * batch:(k + 1) * batch]
+                likelihood[k - 1, j] = actor.get_dist(rows.select("observation")).log_prob(rows["action"]).mean()
+    assert likelihood.argmax(-1).tolist() == [1, 2, 3]

@@ -8,16 +8,21 @@ with two Q-networks and a learned temperature, :class:`~torchrl.objectives.SoftU
 :class:`~torchrl.data.ReplayBuffer` big enough to hold the whole run, which is the data.
 
 Unlike ARS's data (:func:`~torchrl_pcm.data.replay_run.collect_training_run`) the policy
-changes inside episodes (it is updated after every collector batch), so no episode has one
-behaviour policy. Each episode is given a ``policy_id`` of its own, the policy that acted in it
+changes after every collector batch, which need not line up with episodes (it does when
+``frames_per_batch == max_steps`` and the env never terminates). Each episode is given a ``policy_id`` of its own, the policy that acted in it
 being the run's policy over those steps; ``DatasetInfo.extra["start_step"]`` says when in the
 run each episode began.
+
+``snapshot_dir`` keeps the behaviour policies: the actor of every collector batch.
 
 An ARS run of linear policies levels off well below what the zoo's HalfCheetah policies reach,
 so its data never visits their states; a SAC run of a few hundred thousand steps does.
 """
 
 from __future__ import annotations
+
+import os
+from pathlib import Path
 
 import torch
 from tensordict import TensorDict
@@ -28,7 +33,7 @@ from tqdm.auto import tqdm
 from torchrl_pcm.data.info import DatasetInfo
 from torchrl_pcm.envs.factory import make_env
 
-__all__ = ["SAC_DEFAULTS", "collect_sac_run"]
+__all__ = ["SAC_DEFAULTS", "collect_sac_run", "sac_actor"]
 
 #: The run's settings when not given (Haarnoja et al. 2018's, but 128-unit networks: on this
 #: project's 2-core CPU one SACLoss update with 256-unit networks costs about 15-18 ms, with
@@ -50,6 +55,7 @@ def collect_sac_run(
     tau: float = SAC_DEFAULTS["tau"],
     frames_per_batch: int = SAC_DEFAULTS["frames_per_batch"],
     progress: bool = True,
+    snapshot_dir: str | os.PathLike | None = None,
 ) -> TensorDict:
     """Train SAC for ``steps`` env steps and return every transition it collected, in order.
 
@@ -72,6 +78,11 @@ def collect_sac_run(
             averaging rate.
         frames_per_batch: env steps per collector batch (the policy is updated between batches).
         progress: show a tqdm bar (env steps, and the mean reward per step of the last batch).
+        snapshot_dir: if given, the ``state_dict`` of the actor that collected each collector
+            batch ``k`` is saved there as ``batch_{k:04d}.pt`` (load it into
+            :func:`sac_actor` ``(env_id, hidden)``): the behaviour policies, to evaluate or
+            validate with. With ``frames_per_batch == max_steps`` and no terminations, batch
+            ``k`` is episode ``k``; otherwise ``extra["start_step"]`` maps episodes to batches.
 
     Returns:
         TensorDict ``[steps]`` with ``observation``, ``action``, ``("next", "observation")``,
@@ -88,7 +99,7 @@ def collect_sac_run(
     from torchrl.collectors import Collector
     from torchrl.data import LazyTensorStorage, ReplayBuffer
     from torchrl.envs import StepCounter
-    from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+    from torchrl.modules import MLP, ValueOperator
     from torchrl.objectives import SACLoss, SoftUpdate
 
     for name, value in (("steps", steps), ("max_steps", max_steps), ("hidden", hidden),
@@ -111,12 +122,7 @@ def collect_sac_run(
             raise ValueError(f"{env_id}: SAC here needs flat observation and action vectors, got "
                              f"{env.observation_spec['observation'].shape} and {spec.shape}")
         obs_dim, act_dim = env.observation_spec["observation"].shape[-1], spec.shape[-1]
-        actor = ProbabilisticActor(
-            TensorDictModule(nn.Sequential(MLP(in_features=obs_dim, out_features=2 * act_dim, num_cells=[hidden] * 2,
-                                               activation_class=nn.ReLU), NormalParamExtractor()),
-                             in_keys=["observation"], out_keys=["loc", "scale"]),
-            in_keys=["loc", "scale"], spec=spec, distribution_class=TanhNormal,
-            distribution_kwargs={"low": spec.space.low, "high": spec.space.high})
+        actor = _actor(obs_dim, spec, hidden)
         qvalue = ValueOperator(MLP(in_features=obs_dim + act_dim, out_features=1, num_cells=[hidden] * 2,
                                    activation_class=nn.ReLU), in_keys=["observation", "action"])
         loss = SACLoss(actor, qvalue, num_qvalue_nets=2, loss_function="l2")
@@ -127,8 +133,13 @@ def collect_sac_run(
         collector = Collector(env, actor, frames_per_batch=frames_per_batch, total_frames=steps,
                               init_random_frames=random_steps, auto_register_policy_transforms=False)
         pbar = tqdm(total=steps, desc=f"SAC {env_id}", unit="step", disable=not progress)
+        if snapshot_dir is not None:
+            snapshot_dir = Path(snapshot_dir)
+            snapshot_dir.mkdir(parents=True, exist_ok=True)
         try:
-            for batch in collector:
+            for k, batch in enumerate(collector):
+                if snapshot_dir is not None:  # the actor that collected this batch, before it learns from it
+                    torch.save(actor.state_dict(), snapshot_dir / f"batch_{k:04d}.pt")
                 batch = batch.reshape(-1)
                 buffer.extend(batch)
                 if len(buffer) >= random_steps:
@@ -144,6 +155,34 @@ def collect_sac_run(
             pbar.close()
             collector.shutdown()
     return _as_dataset_layout(buffer[:], env_id, seed, max_steps, dict(steps=steps, **settings))
+
+
+def _actor(obs_dim: int, spec, hidden: int):
+    from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
+
+    return ProbabilisticActor(
+        TensorDictModule(nn.Sequential(MLP(in_features=obs_dim, out_features=2 * spec.shape[-1],
+                                           num_cells=[hidden] * 2, activation_class=nn.ReLU), NormalParamExtractor()),
+                         in_keys=["observation"], out_keys=["loc", "scale"]),
+        in_keys=["loc", "scale"], spec=spec, distribution_class=TanhNormal,
+        distribution_kwargs={"low": spec.space.low, "high": spec.space.high})
+
+
+def sac_actor(env_id: str, hidden: int = SAC_DEFAULTS["hidden"]):
+    """The actor :func:`collect_sac_run` trains (a tanh-Gaussian :class:`~torchrl.modules.ProbabilisticActor`),
+    untrained: load a ``snapshot_dir`` file into it. It samples actions under
+    ``set_exploration_type(ExplorationType.RANDOM)``, as it did while collecting.
+
+    Examples:
+        >>> actor = sac_actor("Pendulum-v1", hidden=8)
+        >>> actor(TensorDict({"observation": torch.zeros(3)})).get("action").shape
+        torch.Size([1])
+    """
+    env = make_env(env_id)
+    try:
+        return _actor(env.observation_spec["observation"].shape[-1], env.action_spec, hidden)
+    finally:
+        env.close()
 
 
 def _as_dataset_layout(run: TensorDict, env_id: str, seed: int, max_steps: int, settings: dict) -> TensorDict:
