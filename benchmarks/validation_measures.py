@@ -8,7 +8,10 @@ on the holdout episodes its training held out (same split seed), the one-step dy
 early stopping uses today, the open-loop replay errors of
 :func:`torchrl_pcm.training.validation.replay_errors` (each whole episode from its start) and the
 k-step open-loop MSE (``PCMLoss(rollout_steps=k)``'s chains from every 5th step, the encoder
-reading the real history; ``--horizons``), and correlates each with the model's
+reading the real history; ``--horizons``), with ``--behaviour-snapshots`` the behaviour value
+error (closed loop: each held-out episode's own behaviour policy, saved by
+``collect_sac_run(snapshot_dir=)``, rolled out in the model as OPE rolls out a target, against
+that episode's real discounted return; normalised as OPE's error), and correlates each with the model's
 normalised absolute OPE error on the run's targets (Spearman over all points, and the mean of the
 per-seed Spearman). Prints a markdown table. The true values are read only to score the
 measures, never to choose anything.
@@ -24,8 +27,12 @@ from pathlib import Path
 import numpy as np
 import torch
 from scipy import stats
+from torchrl.envs.utils import ExplorationType
 
 from torchrl_pcm.data import TrajectoryDataset
+from torchrl_pcm.data.sac_run import sac_actor
+from torchrl_pcm.evaluation import evaluate
+from torchrl_pcm.evaluation.returns import discounted_return
 from torchrl_pcm.metrics import absolute_error
 from torchrl_pcm.objectives import PCMLoss
 from torchrl_pcm.training import TrainingConfig, WorldModelTrainer
@@ -35,7 +42,35 @@ from torchrl_pcm.world_model import PolicyConditionedWorldModel
 MEASURES = ("one-step MSE", "replay return error", "replay MSE")  # and each "k-step MSE"
 
 
-def points(run: Path, kind: str, data: Path | None = None, horizons=()) -> list[dict]:
+def behaviour_value_errors(model, holdout, snapshots: Path, gamma: float, num_rollouts: int = 5) -> np.ndarray:
+    """Per member: OPE's normalised absolute error on the held-out episodes' own behaviour
+    policies (SAC snapshots, sampling as they did while collecting; the run's uniform episodes
+    left out), each scored against its one real episode's discounted return."""
+    info = holdout.info
+    settings = info.extra["settings"]
+    if settings["frames_per_batch"] != info.max_steps or holdout.data["next", "terminated"].any():
+        raise ValueError("behaviour snapshots are per collector batch; they are per episode only when "
+                         "frames_per_batch == max_steps and no episode terminates")
+    ids = holdout.episode_policy_ids.tolist()
+    starts = [info.extra["start_step"][k] for k in ids]
+    keep = [i for i, s in enumerate(starts) if s >= settings["random_steps"]]
+    policies = {}
+    for i in keep:
+        actor = sac_actor(info.env_id, settings["hidden"])
+        actor.load_state_dict(torch.load(snapshots / f"batch_{starts[i] // settings['frames_per_batch']:04d}.pt",
+                                         weights_only=True))
+        policies[f"episode_{ids[i]}"] = actor
+    episodes = holdout.episodes(keep)
+    rewards = (episodes["next", "reward"].squeeze(-1) * episodes["pcm", "mask"]).double()
+    real = discounted_return(rewards, gamma)[0].numpy()
+    est = evaluate(model, policies, num_rollouts=num_rollouts, max_steps=info.max_steps, gamma=gamma,
+                   initial_observations=episodes["observation"][:, 0], exploration_type=ExplorationType.RANDOM,
+                   progress=False)
+    values = np.array([e.member_values or [e.value] for e in est.values()])  # [policies, K]
+    return np.array([absolute_error(real, values[:, k]) for k in range(values.shape[1])])
+
+
+def points(run: Path, kind: str, data: Path | None = None, horizons=(), snapshots: Path | None = None) -> list[dict]:
     results = json.loads((run / "results.json").read_text())
     names = list(results["true_values"])
     truth = [results["true_values"][n]["value"] for n in names]
@@ -49,6 +84,10 @@ def points(run: Path, kind: str, data: Path | None = None, horizons=()) -> list[
         replay = replay_errors(model, trainer.holdout_data)
         episodes = trainer.holdout_data
         episodes = episodes if model.ensemble_size == 1 else episodes.expand(model.ensemble_size, *episodes.shape)
+        behaviour = None
+        if snapshots is not None:
+            holdout = dataset.split(config.holdout_fraction, seed=config.seed)[1]
+            behaviour = behaviour_value_errors(model, holdout, snapshots, results["config"]["gamma"])
         with torch.no_grad():
             chains = {k: PCMLoss(model, rollout_steps=k, rollout_stride=5)(episodes)["member_rollout_mse"]
                       for k in horizons}
@@ -59,7 +98,8 @@ def points(run: Path, kind: str, data: Path | None = None, horizons=()) -> list[
             out.append({"seed": int(seed), "member": k, "ope_error": absolute_error(truth, values[:, k]),
                         "one-step MSE": float(one_step[k]), "replay return error": float(replay["replay_return_error"][k]),
                         "replay MSE": float(replay["replay_mse"][k]),
-                        **{f"{h}-step MSE": float(chain[k]) for h, chain in chains.items()}})
+                        **{f"{h}-step MSE": float(chain[k]) for h, chain in chains.items()},
+                        **({} if behaviour is None else {"behaviour value error": float(behaviour[k])})})
     return out
 
 
@@ -78,10 +118,14 @@ def main():
     parser.add_argument("--methods", nargs="+", default=["PCM", "PAM"])
     parser.add_argument("--horizons", type=int, nargs="*", default=[5, 20],
                         help="the k of each k-step open-loop MSE")
+    parser.add_argument("--behaviour-snapshots", type=Path, default=None, metavar="DIR",
+                        help="the SAC run's actor snapshots (collect_sac_run(snapshot_dir=)): adds the "
+                             "behaviour value error")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    measures = [*MEASURES, *(f"{h}-step MSE" for h in args.horizons)]
+    measures = [*MEASURES, *(f"{h}-step MSE" for h in args.horizons),
+                *(["behaviour value error"] if args.behaviour_snapshots else [])]
     print("| run | method | points | " + " | ".join(f"Spearman: {m} (per seed)" for m in measures) + " |")
     print("|---|---|---|" + "---|" * len(measures))
     pooled = {kind: [] for kind in args.methods}
@@ -89,7 +133,7 @@ def main():
         for kind in args.methods:
             if not list(run.glob(f"seed*/{kind.lower()}.pt")):
                 continue  # the run did not train this method
-            pts = points(run, kind, args.data, args.horizons)
+            pts = points(run, kind, args.data, args.horizons, args.behaviour_snapshots)
             print(row(run.name, kind, pts, measures), flush=True)
             (run / f"validation_{kind.lower()}.json").write_text(json.dumps(pts, indent=1))
             pooled[kind] += [{**p, "seed": (run.name, p["seed"])} for p in pts]
