@@ -113,8 +113,9 @@ def main():
     parser.add_argument("--data", type=Path, default=None,
                         help="the runs' dataset, for runs made with --reuse (default: RUN/data)")
     parser.add_argument("--pool", action="store_true",
-                        help="also a row per method over every run's points (runs of other settings "
-                             "on the same data and targets)")
+                        help="also a row per method, and one for all methods, over every run's points "
+                             "(runs of other settings on the same data and targets); its per-seed "
+                             "Spearman groups the runs' models by training seed (the same holdout episodes)")
     parser.add_argument("--methods", nargs="+", default=["PCM", "PAM"])
     parser.add_argument("--horizons", type=int, nargs="*", default=[5, 20],
                         help="the k of each k-step open-loop MSE")
@@ -136,20 +137,21 @@ def main():
             pts = points(run, kind, args.data, args.horizons, args.behaviour_snapshots)
             print(row(run.name, kind, pts, measures), flush=True)
             (run / f"validation_{kind.lower()}.json").write_text(json.dumps(pts, indent=1))
-            pooled[kind] += [{**p, "seed": (run.name, p["seed"])} for p in pts]
-    if args.pool:  # per seed: within one run and seed (an ensemble's members)
+            pooled[kind] += pts
+    if args.pool:
+        pooled["all"] = [p for kind in args.methods for p in pooled[kind]]
         for kind, pts in pooled.items():
             if pts:
-                print(row("all runs", kind, pts, measures, per_seed=False), flush=True)
+                print(row("all runs", kind, pts, measures), flush=True)
 
 
-def row(name: str, kind: str, pts: list[dict], measures: list[str], per_seed: bool = True) -> str:
+def row(name: str, kind: str, pts: list[dict], measures: list[str]) -> str:
     """One table row: each measure's Spearman with the OPE error over ``pts`` (and per seed)."""
     err = [p["ope_error"] for p in pts]
     cells = []
     for m in measures:
         cell = f"{spearman([p[m] for p in pts], err):+.2f}"
-        if per_seed and len(pts) > len({p["seed"] for p in pts}):  # several points per seed
+        if len(pts) > len({p["seed"] for p in pts}):  # several points per seed
             by_seed = [spearman([p[m] for p in pts if p["seed"] == s], [p["ope_error"] for p in pts if p["seed"] == s])
                        for s in sorted({p["seed"] for p in pts})]
             cell += f" ({np.nanmean(by_seed):+.2f})"
