@@ -31,43 +31,32 @@ from torchrl.envs.utils import ExplorationType
 
 from torchrl_pcm.data import TrajectoryDataset
 from torchrl_pcm.data.sac_run import sac_actor
-from torchrl_pcm.evaluation import evaluate
-from torchrl_pcm.evaluation.returns import discounted_return
 from torchrl_pcm.metrics import absolute_error
 from torchrl_pcm.objectives import PCMLoss
 from torchrl_pcm.training import TrainingConfig, WorldModelTrainer
-from torchrl_pcm.training.validation import replay_errors
+from torchrl_pcm.training.validation import behaviour_value_errors, replay_errors
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
 MEASURES = ("one-step MSE", "replay return error", "replay MSE")  # and each "k-step MSE"
 
 
-def behaviour_value_errors(model, holdout, snapshots: Path, gamma: float, num_rollouts: int = 5) -> np.ndarray:
-    """Per member: OPE's normalised absolute error on the held-out episodes' own behaviour
-    policies (SAC snapshots, sampling as they did while collecting; the run's uniform episodes
-    left out), each scored against its one real episode's discounted return."""
+def behaviour_errors(model, holdout, snapshots: Path, gamma: float) -> torch.Tensor:
+    """:func:`behaviour_value_errors` on the held-out episodes of a SAC replay dataset, each
+    with the snapshot that collected it (sampling, as it did; the run's uniform episodes left out)."""
     info = holdout.info
     settings = info.extra["settings"]
     if settings["frames_per_batch"] != info.max_steps or holdout.data["next", "terminated"].any():
         raise ValueError("behaviour snapshots are per collector batch; they are per episode only when "
                          "frames_per_batch == max_steps and no episode terminates")
-    ids = holdout.episode_policy_ids.tolist()
-    starts = [info.extra["start_step"][k] for k in ids]
+    starts = [info.extra["start_step"][k] for k in holdout.episode_policy_ids.tolist()]
     keep = [i for i, s in enumerate(starts) if s >= settings["random_steps"]]
-    policies = {}
+    policies = []
     for i in keep:
-        actor = sac_actor(info.env_id, settings["hidden"])
-        actor.load_state_dict(torch.load(snapshots / f"batch_{starts[i] // settings['frames_per_batch']:04d}.pt",
-                                         weights_only=True))
-        policies[f"episode_{ids[i]}"] = actor
-    episodes = holdout.episodes(keep)
-    rewards = (episodes["next", "reward"].squeeze(-1) * episodes["pcm", "mask"]).double()
-    real = discounted_return(rewards, gamma)[0].numpy()
-    est = evaluate(model, policies, num_rollouts=num_rollouts, max_steps=info.max_steps, gamma=gamma,
-                   initial_observations=episodes["observation"][:, 0], exploration_type=ExplorationType.RANDOM,
-                   progress=False)
-    values = np.array([e.member_values or [e.value] for e in est.values()])  # [policies, K]
-    return np.array([absolute_error(real, values[:, k]) for k in range(values.shape[1])])
+        policies.append(sac_actor(info.env_id, settings["hidden"]))
+        batch = starts[i] // settings["frames_per_batch"]
+        policies[-1].load_state_dict(torch.load(snapshots / f"batch_{batch:04d}.pt", weights_only=True))
+    return behaviour_value_errors(model, holdout.episodes(keep), policies, gamma,
+                                  exploration_type=ExplorationType.RANDOM)
 
 
 def points(run: Path, kind: str, data: Path | None = None, horizons=(), snapshots: Path | None = None) -> list[dict]:
@@ -87,7 +76,7 @@ def points(run: Path, kind: str, data: Path | None = None, horizons=(), snapshot
         behaviour = None
         if snapshots is not None:
             holdout = dataset.split(config.holdout_fraction, seed=config.seed)[1]
-            behaviour = behaviour_value_errors(model, holdout, snapshots, results["config"]["gamma"])
+            behaviour = behaviour_errors(model, holdout, snapshots, results["config"]["gamma"])
         with torch.no_grad():
             chains = {k: PCMLoss(model, rollout_steps=k, rollout_stride=5)(episodes)["member_rollout_mse"]
                       for k in horizons}

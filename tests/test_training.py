@@ -437,3 +437,35 @@ def test_replay_errors_match_a_hand_rolled_replay_and_can_drive_model_selection(
     assert trainer.best_score == pytest.approx(min(h["holdout_replay_return_error"] for h in trainer.history))
     with pytest.raises(ValueError, match="selection_metric must be one of"):
         TrainingConfig(selection_metric="loss")
+
+
+def test_behaviour_value_errors_score_each_episodes_own_policy_against_its_real_return():
+    from torchrl_pcm.data import TrajectoryDataset, collect
+    from torchrl_pcm.evaluation import evaluate
+    from torchrl_pcm.policies import RandomPolicy, ZeroPolicy
+    from torchrl_pcm.training import build_model
+    from torchrl_pcm.training.validation import behaviour_value_errors
+
+    policies = [RandomPolicy(3, -1.0, 1.0, seed=0), ZeroPolicy(3), RandomPolicy(3, 0.5, 1.0, seed=1)]
+    data = TrajectoryDataset(collect("Hopper-v5", {f"r{s}": p for s, p in enumerate(policies)},
+                                     num_episodes=1, max_steps=25, progress=False))
+    torch.manual_seed(0)
+    model = build_model(data, hidden_size=16, encoder_hidden_size=8, embedding_size=4, decoder_hidden_size=16,
+                        ensemble_size=2).eval()
+    episodes = data.episodes()
+    got = behaviour_value_errors(model, episodes, policies, gamma=0.9, num_rollouts=2)
+    real = []  # each episode's discounted return, by hand
+    for e in range(3):
+        rewards = episodes["next", "reward"][e, :int(episodes["pcm", "mask"][e].sum()), 0].tolist()
+        real.append(sum(0.9 ** t * r for t, r in enumerate(rewards)))
+    est = evaluate(model, {f"p{i}": p for i, p in enumerate(policies)}, num_rollouts=2,
+                   max_steps=int(episodes["pcm", "mask"].sum(-1).max()), gamma=0.9,
+                   initial_observations=episodes["observation"][:, 0], progress=False)
+    values = [e.member_values for e in est.values()]
+    scale = max(real) - min(real)
+    want = [sum(abs(v[k] - r) for v, r in zip(values, real)) / 3 / scale for k in range(2)]
+    torch.testing.assert_close(got, torch.tensor(want, dtype=torch.float64))
+    swapped = behaviour_value_errors(model, episodes, policies[::-1], gamma=0.9, num_rollouts=2)
+    assert not torch.allclose(swapped, got)  # each episode is scored with its own policy
+    with pytest.raises(ValueError, match="one policy per episode: 3 episodes, 2 policies"):
+        behaviour_value_errors(model, episodes, policies[:2])

@@ -4,6 +4,9 @@ The one-step holdout error (teacher forcing) says little about an imagined rollo
 compound. :func:`replay_errors` rolls each held-out episode's *own actions* from its *own start*
 inside the model (open loop, through the same imagined step as OPE) and compares with what
 really happened: the discounted return (what OPE estimates) and the observations along the way.
+:func:`behaviour_value_errors` closes the loop: each held-out episode's own behaviour policy is
+rolled out in the model as OPE rolls out a target, and its value is scored against the episode's
+real return.
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl_pcm.evaluation.returns import discounted_return
 from torchrl_pcm.keys import DEFAULT_GAMMA, MASK, MEMBER, VALID_NEXT
 
-__all__ = ["replay_errors"]
+__all__ = ["behaviour_value_errors", "replay_errors"]
 
 
 @torch.no_grad()
@@ -86,3 +89,52 @@ def replay_errors(model, episodes: TensorDictBase, gamma: float = DEFAULT_GAMMA,
     replay_mse = (sq.double() * valid).reshape(K, -1).sum(-1) / valid.reshape(K, -1).sum(-1).clamp_min(1.0)
     return {"replay_return_error": return_error.double().cpu(), "replay_mse": replay_mse.cpu(),
             "ensemble_return_error": ensemble_error.double().cpu()}
+
+
+def behaviour_value_errors(model, episodes: TensorDictBase, policies, gamma: float = DEFAULT_GAMMA,
+                           num_rollouts: int = 5, seed: int = 0, exploration_type=None) -> torch.Tensor:
+    """OPE's normalised absolute error on held-out episodes' own behaviour policies, per member.
+
+    Each policy is evaluated in the model with :func:`~torchrl_pcm.evaluation.evaluate`, the
+    targets' own path (``num_rollouts`` rollouts from the episodes' starts, as long as the
+    longest episode), and scored against its episode's real discounted return, normalised by
+    the range of those returns (:func:`~torchrl_pcm.metrics.absolute_error`). Unlike
+    :func:`replay_errors`, the actions react to the imagined states, as a target's do.
+
+    Args:
+        model: a PCM/PAM (any ensemble size).
+        episodes: padded episodes ``[E, T]``, ``E >= 2`` with returns not all equal.
+        policies: ``E`` TensorDict policies, ``policies[i]`` the one that collected episode ``i``.
+        gamma, num_rollouts, seed: as in ``evaluate``.
+        exploration_type: how the policies act, e.g. ``ExplorationType.RANDOM`` for stochastic
+            behaviour policies that sampled their actions (``None``: the caller's setting).
+
+    Returns:
+        float64 ``[K]``: each member's error (an ensemble's members each roll out on their own).
+
+    Examples:
+        >>> from torchrl_pcm.data import TrajectoryDataset, collect
+        >>> from torchrl_pcm.policies import RandomPolicy
+        >>> from torchrl_pcm.training import build_model
+        >>> policies = [RandomPolicy(3, -1.0, 1.0, seed=s) for s in range(3)]
+        >>> data = TrajectoryDataset(collect("Hopper-v5", {f"r{s}": p for s, p in enumerate(policies)},
+        ...                                  num_episodes=1, max_steps=20, progress=False))
+        >>> model = build_model(data, hidden_size=16, encoder_hidden_size=8, embedding_size=4, decoder_hidden_size=16)
+        >>> behaviour_value_errors(model, data.episodes(), policies).shape
+        torch.Size([1])
+    """
+    from torchrl_pcm.evaluation import evaluate
+    from torchrl_pcm.metrics import absolute_error
+
+    E = episodes.shape[0]
+    if len(policies) != E:
+        raise ValueError(f"behaviour_value_errors needs one policy per episode: {E} episodes, {len(policies)} policies")
+    mask = episodes.get(MASK)
+    real = discounted_return(episodes.get(("next", "reward")).squeeze(-1).double() * mask, gamma)[0]
+    est = evaluate(model, {f"episode_{i}": p for i, p in enumerate(policies)}, num_rollouts=num_rollouts,
+                   max_steps=int(mask.sum(-1).max()), gamma=gamma, seed=seed,
+                   initial_observations=episodes.get("observation")[:, 0], exploration_type=exploration_type,
+                   progress=False)
+    values = torch.tensor([e.member_values or [e.value] for e in est.values()], dtype=torch.float64)  # [E, K]
+    return torch.tensor([absolute_error(real.tolist(), values[:, k].tolist()) for k in range(values.shape[1])],
+                        dtype=torch.float64)
