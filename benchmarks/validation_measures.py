@@ -111,6 +111,8 @@ def main():
     parser.add_argument("--behaviour-snapshots", type=Path, default=None, metavar="DIR",
                         help="the SAC run's actor snapshots (collect_sac_run(snapshot_dir=)): adds the "
                              "behaviour value error")
+    parser.add_argument("--reuse", action="store_true",
+                        help="read each run's saved RUN/validation_<method>.json when it has every measure")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -123,9 +125,12 @@ def main():
         for kind in args.methods:
             if not list(run.glob(f"seed*/{kind.lower()}.pt")):
                 continue  # the run did not train this method
-            pts = points(run, kind, args.data, args.horizons, args.behaviour_snapshots)
+            saved = run / f"validation_{kind.lower()}.json"
+            pts = json.loads(saved.read_text()) if args.reuse and saved.is_file() else []
+            if not pts or any(m not in pts[0] for m in measures):
+                pts = points(run, kind, args.data, args.horizons, args.behaviour_snapshots)
+                saved.write_text(json.dumps(pts, indent=1))
             print(row(run.name, kind, pts, measures), flush=True)
-            (run / f"validation_{kind.lower()}.json").write_text(json.dumps(pts, indent=1))
             pooled[kind] += pts
     if args.pool:
         pooled["all"] = [p for kind in args.methods for p in pooled[kind]]
