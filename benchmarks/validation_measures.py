@@ -113,6 +113,8 @@ def main():
                              "behaviour value error")
     parser.add_argument("--reuse", action="store_true",
                         help="read each run's saved RUN/validation_<method>.json when it has every measure")
+    parser.add_argument("--plot", type=Path, default=None,
+                        help="write each measure against the OPE error over every run's points here")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -137,6 +139,31 @@ def main():
         for kind, pts in pooled.items():
             if pts:
                 print(row("all runs", kind, pts, measures), flush=True)
+    if args.plot:
+        plot(pooled, measures, args.plot)
+
+
+def plot(pooled: dict[str, list[dict]], measures: list[str], path: Path) -> None:
+    """One panel per measure: each model's measure against its OPE error, a colour per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(measures), figsize=(3.2 * len(measures), 3.2), sharey=True, squeeze=False)
+    for ax, m in zip(axes[0], measures):
+        for kind, pts in pooled.items():
+            if kind != "all" and pts:
+                ax.scatter([p[m] for p in pts], [p["ope_error"] for p in pts], s=14, label=kind)
+        every = [p for kind, pts in pooled.items() if kind != "all" for p in pts]
+        rho = spearman([p[m] for p in every], [p["ope_error"] for p in every])
+        ax.set(xlabel=m, title=f"Spearman {rho:+.2f}")
+        ax.set_xscale("log")
+    axes[0][0].set_ylabel("OPE normalised absolute error")
+    axes[0][0].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    print(f"plot: {path}")
 
 
 def row(name: str, kind: str, pts: list[dict], measures: list[str]) -> str:
