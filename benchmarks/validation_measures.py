@@ -123,6 +123,7 @@ def main():
     print("| run | method | points | " + " | ".join(f"Spearman: {m} (per seed)" for m in measures) + " |")
     print("|---|---|---|" + "---|" * len(measures))
     pooled = {kind: [] for kind in args.methods}
+    run_means = []  # one point per (run, method): the means over its models
     for run in args.runs:
         for kind in args.methods:
             if not list(run.glob(f"seed*/{kind.lower()}.pt")):
@@ -134,11 +135,14 @@ def main():
                 saved.write_text(json.dumps(pts, indent=1))
             print(row(run.name, kind, pts, measures), flush=True)
             pooled[kind] += pts
+            run_means.append({m: float(np.mean([p[m] for p in pts])) for m in ["ope_error", *measures]})
     if args.pool:
         pooled["all"] = [p for kind in args.methods for p in pooled[kind]]
         for kind, pts in pooled.items():
             if pts:
                 print(row("all runs", kind, pts, measures), flush=True)
+        # one point per run (a seed of its own, so no per-seed column)
+        print(row("run means", "all", [{**p, "seed": i} for i, p in enumerate(run_means)], measures))
     if args.plot:
         plot(pooled, measures, args.plot)
 
@@ -149,6 +153,7 @@ def plot(pooled: dict[str, list[dict]], measures: list[str], path: Path) -> None
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     fig, axes = plt.subplots(1, len(measures), figsize=(3.2 * len(measures), 3.2), sharey=True, squeeze=False)
     for ax, m in zip(axes[0], measures):
@@ -159,6 +164,7 @@ def plot(pooled: dict[str, list[dict]], measures: list[str], path: Path) -> None
         rho = spearman([p[m] for p in every], [p["ope_error"] for p in every])
         ax.set(xlabel=m, title=f"Spearman {rho:+.2f}")
         ax.set_xscale("log")
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())  # the decades only: no overlapping labels
     axes[0][0].set_ylabel("OPE normalised absolute error")
     axes[0][0].legend()
     fig.tight_layout()
