@@ -9,9 +9,9 @@ with two Q-networks and a learned temperature, :class:`~torchrl.objectives.SoftU
 
 Unlike ARS's data (:func:`~torchrl_pcm.data.replay_run.collect_training_run`) the policy
 changes after every collector batch, which need not line up with episodes (it does when
-``frames_per_batch == max_steps`` and the env never terminates). Each episode is given a ``policy_id`` of its own, the policy that acted in it
-being the run's policy over those steps; ``DatasetInfo.extra["start_step"]`` says when in the
-run each episode began.
+``frames_per_batch == max_steps`` and the env never terminates). Each episode is given a
+``policy_id`` of its own, the policy that acted in it being the run's policy over those steps;
+``DatasetInfo.extra["start_step"]`` says when in the run each episode began.
 
 ``snapshot_dir`` keeps the behaviour policies: the actor of every collector batch.
 
