@@ -40,10 +40,11 @@ class PCMLoss(LossModule):
             branches off the real history at the chain's start and reads the chain's own
             predicted states, as in an imagined rollout, so the gradient reaches how the
             encoder reads the model's errors (one encoder step per chain step).
-            ``"predicted_fixed"``: the same embeddings, but those read from predicted states
-            are constants to the loss: the dynamics learn to act on the embeddings an imagined
+            ``"predicted_fixed"``: the same embeddings, as constants to the loss at every chain
+            step after the first: the dynamics learn to act on the embeddings an imagined
             rollout gives them, and the encoder cannot learn to correct the model's errors (it
-            learns from the chains only through the real history's embedding at each start).
+            learns from the chains only through the embedding of their first, one-step
+            prediction, read from the real history).
         rollout_weight: weight of ``loss_rollout``.
         rollout_stride: start the open-loop chains at every ``rollout_stride``-th step of the
             chunk only (``0, s, 2s, ...``; neighbouring chains overlap nearly step for step),
