@@ -4,7 +4,7 @@
 
 Reads finished benchmark runs (``torchrl-pcm benchmark ... --out DIR``; ensemble runs give one
 point per member and seed, single-model runs one per seed). For every saved model it recomputes,
-on the holdout episodes its training held out (same split seed), the one-step dynamics MSE that
+on the holdout episodes its training held out (the run's split: seed and holdout_split), the one-step dynamics MSE that
 early stopping uses today, the open-loop replay errors of
 :func:`torchrl_pcm.training.validation.replay_errors` (each whole episode from its start) and the
 k-step open-loop MSE (``PCMLoss(rollout_steps=k)``'s chains from every 5th step, the encoder
@@ -67,7 +67,8 @@ def points(run: Path, kind: str, data: Path | None = None, horizons=(), snapshot
     out = []
     for seed, by_name in results["estimate_details"][kind].items():
         model = PolicyConditionedWorldModel.load(run / f"seed{seed}" / f"{kind.lower()}.pt").eval()
-        config = TrainingConfig(seed=int(seed), logger=None, progress=False)
+        config = TrainingConfig(seed=int(seed), logger=None, progress=False,
+                                holdout_split=results["config"].get("holdout_split", "episodes"))
         trainer = WorldModelTrainer(model, dataset, config)  # the run's own holdout split
         one_step = trainer.member_holdout_errors()
         replay = replay_errors(model, trainer.holdout_data)
@@ -75,8 +76,7 @@ def points(run: Path, kind: str, data: Path | None = None, horizons=(), snapshot
         episodes = episodes if model.ensemble_size == 1 else episodes.expand(model.ensemble_size, *episodes.shape)
         behaviour = None
         if snapshots is not None:
-            holdout = dataset.split(config.holdout_fraction, seed=config.seed)[1]
-            behaviour = behaviour_errors(model, holdout, snapshots, results["config"]["gamma"])
+            behaviour = behaviour_errors(model, trainer.holdout_set, snapshots, results["config"]["gamma"])
         with torch.no_grad():
             chains = {k: PCMLoss(model, rollout_steps=k, rollout_stride=5)(episodes)["member_rollout_mse"]
                       for k in horizons}

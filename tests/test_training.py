@@ -260,6 +260,17 @@ def test_bad_encoder_warmups_are_named(hopper_data):
             TrainingConfig(encoder_warmup=bad)
 
 
+def test_a_policy_holdout_scores_a_policy_the_model_never_trains_on(hopper_data):
+    model = build_model(hopper_data, **SMALL)
+    trainer = WorldModelTrainer(model, hopper_data, quiet(max_updates=1, holdout_split="policies", seed=3))
+    held = trainer.holdout_set.episode_policy_ids.unique().tolist()
+    assert len(held) == 1 and trainer.holdout_set.num_episodes == 6  # one of the two policies, all its episodes
+    assert (trainer.holdout_data["policy_id"][:, 0] == held[0]).all()
+    assert not (trainer.batches.data["policy_id"] == held[0]).any()
+    latest = WorldModelTrainer(model, hopper_data, quiet(max_updates=1, holdout_split="latest", holdout_fraction=0.25))
+    assert latest.holdout_set.episode_ids.tolist() == hopper_data.episode_ids[-3:].tolist()
+
+
 def test_config_errors_are_named():
     with pytest.raises(ValueError, match="chunk_len"):
         TrainingConfig(chunk_len=0)
@@ -275,6 +286,8 @@ def test_config_errors_are_named():
         TrainingConfig(input_noise=-0.01)
     with pytest.raises(ValueError, match="TrainingConfig.rollout_encoder must be one of"):
         TrainingConfig(rollout_encoder="imagined")
+    with pytest.raises(ValueError, match="TrainingConfig.holdout_split must be one of"):
+        TrainingConfig(holdout_split="policy")
 
 
 def test_resume_refuses_same_size_data_with_other_content(hopper_data, tmp_path):

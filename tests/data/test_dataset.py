@@ -88,6 +88,39 @@ def test_split_by_episode_seeded(td):
         TrajectoryDataset(transitions([2])).split()
 
 
+def test_split_by_policies_holds_out_whole_policies():
+    # 12 episodes of 4 policies with 6, 3, 2 and 1 episodes
+    ids = [0] * 6 + [1] * 3 + [2] * 2 + [3]
+    ds = TrajectoryDataset(transitions([3] * 12, seed=4, policy_ids=ids))
+    for seed in range(6):
+        train, hold = ds.split(0.25, seed=seed, by="policies")
+        held = set(hold.episode_policy_ids.tolist())
+        assert held.isdisjoint(train.episode_policy_ids.tolist())  # no policy on both sides
+        assert train.num_episodes + hold.num_episodes == 12
+        assert hold.num_episodes == sum(ids.count(p) for p in held)  # every episode of each held policy
+        # policies are added until they reach 3 episodes: without the last one added it falls short
+        assert hold.num_episodes >= 3 and any(hold.num_episodes - ids.count(p) < 3 for p in held)
+    # a fraction no policy subset below all of them reaches still leaves one policy to train on
+    train, hold = ds.split(0.95, seed=0, by="policies")
+    assert len(set(train.episode_policy_ids.tolist())) == 1
+    # one episode per policy: the same episodes as the random split of the same seed
+    one_each = TrajectoryDataset(transitions([3] * 10, seed=5, policy_ids=list(range(10))))
+    assert (one_each.split(0.3, seed=2, by="policies")[1].episode_ids.tolist()
+            == one_each.split(0.3, seed=2)[1].episode_ids.tolist())
+    with pytest.raises(ValueError, match="at least 2 behaviour policies"):
+        TrajectoryDataset(transitions([3] * 4, seed=6)).split(by="policies")
+
+
+def test_split_latest_is_the_last_episodes_for_every_seed():
+    ds = TrajectoryDataset(transitions([3, 4, 2, 5, 3, 2, 4, 3, 3, 2], seed=7))
+    train, hold = ds.split(0.2, seed=0, by="latest")
+    assert hold.episode_ids.tolist() == [8, 9] and train.episode_ids.tolist() == list(range(8))
+    assert ds.split(0.2, seed=5, by="latest")[1].episode_ids.tolist() == [8, 9]
+    torch.testing.assert_close(hold.data["observation"], ds.data["observation"][-5:])
+    with pytest.raises(ValueError, match=r"by=\) must be one of .*'latest'.*got 'last'"):
+        ds.split(0.2, by="last")
+
+
 def test_collect_info_survives_constructor_and_save(tmp_path):
     from tests.data.helpers import linear_policy
     from torchrl_pcm.data import collect

@@ -82,11 +82,16 @@ def _add_policy_args(p, help_: str) -> None:
 
 
 def _add_batch_args(p) -> None:
-    """How batches are made and their shape, the learning-rate schedule and the loss's horizon:
-    ``train`` and ``benchmark``."""
+    """Which episodes train, how batches are made and their shape, the learning-rate schedule and
+    the loss's horizon: ``train`` and ``benchmark``."""
+    from torchrl_pcm.data.dataset import HOLDOUT_SPLITS
     from torchrl_pcm.objectives import ROLLOUT_ENCODERS
     from torchrl_pcm.training.config import BATCH_COMPOSITIONS, LR_SCHEDULES, TrainingConfig
 
+    p.add_argument("--holdout-split", choices=HOLDOUT_SPLITS, default=None,
+                   help="the holdout episodes that score the model: random episodes, every episode of random "
+                        "behaviour policies (policies the model does not train on, as in OPE) or the data's last "
+                        f"episodes (a training run's latest policies) (default {TrainingConfig.holdout_split})")
     p.add_argument("--batch-episodes", type=int, default=None,
                    help=f"episode streams per batch (default {TrainingConfig.batch_episodes})")
     p.add_argument("--chunk-len", type=int, default=None,

@@ -11,6 +11,7 @@ import importlib
 from torchrl_pcm.data.collect import collect, collect_seeds
 from torchrl_pcm.data.dataset import (
     EPISODE_INDEX_KEY,
+    HOLDOUT_SPLITS,
     MASK_KEY,
     TIME_KEY,
     VALID_NEXT_KEY,
@@ -25,6 +26,7 @@ from torchrl_pcm.data.writer import DatasetWriter
 
 __all__ = [
     "EPISODE_INDEX_KEY",
+    "HOLDOUT_SPLITS",
     "MASK_KEY",
     "TIME_KEY",
     "VALID_NEXT_KEY",

@@ -25,6 +25,7 @@ from torchrl_pcm.data.validation import MissingKeyError, validate_transitions
 
 __all__ = [
     "EPISODE_INDEX_KEY",
+    "HOLDOUT_SPLITS",
     "MASK_KEY",
     "TIME_KEY",
     "VALID_NEXT_KEY",
@@ -37,6 +38,9 @@ MASK_KEY = keys.MASK
 VALID_NEXT_KEY = keys.VALID_NEXT
 TIME_KEY = ("pcm", "t")
 EPISODE_INDEX_KEY = ("pcm", "episode_index")
+
+#: what :meth:`TrajectoryDataset.split` can hold out (its ``by=``)
+HOLDOUT_SPLITS = ("episodes", "policies", "latest")
 
 _EPISODE_KEYS = (
     "observation",
@@ -259,27 +263,51 @@ class TrajectoryDataset:
         rows = torch.cat([torch.arange(int(s), int(s + n)) for s, n in zip(starts[idx], lengths[idx])])
         return self._derived(self._data[rows])
 
-    def split(self, holdout_fraction: float = 0.1, seed: int = 0) -> tuple[TrajectoryDataset, TrajectoryDataset]:
-        """Split by episode into ``(train, holdout)``, seeded; each side gets at least one episode.
+    def split(
+        self, holdout_fraction: float = 0.1, seed: int = 0, by: str = "episodes"
+    ) -> tuple[TrajectoryDataset, TrajectoryDataset]:
+        """Split into ``(train, holdout)`` by whole episodes; each side gets at least one episode.
 
         Args:
             holdout_fraction: share of episodes in the holdout (rounded, then clamped to
                 ``[1, E - 1]``).
-            seed: seed of the episode permutation.
+            seed: seed of the episode (or policy) permutation.
+            by: what is held out (:data:`HOLDOUT_SPLITS`): ``"episodes"`` (default), random
+                episodes; ``"policies"``, every episode of random behaviour policies (``policy_id``),
+                added until their episodes reach the fraction, and at least one policy each side,
+                so the holdout scores a model on policies it did not train on, as OPE does;
+                ``"latest"``, the last episodes in the dataset's order (``seed`` unused): for a
+                training run's data (``info.source == "training_run"``), its latest policies.
 
         Examples:
             >>> # train, holdout = ds.split(0.1, seed=0)
+            >>> # train, holdout = ds.split(0.1, by="latest")  # a replay run's last 10%
         """
         E = self.num_episodes
         if E < 2:
             raise ValueError(f"split needs at least 2 episodes, the dataset has {E}")
         if not 0.0 < holdout_fraction < 1.0:
             raise ValueError(f"holdout_fraction must be in (0, 1), got {holdout_fraction}")
+        if by not in HOLDOUT_SPLITS:
+            raise ValueError(f"split(by=) must be one of {HOLDOUT_SPLITS}, got {by!r}")
         n_hold = min(max(round(E * holdout_fraction), 1), E - 1)
-        perm = torch.randperm(E, generator=torch.Generator().manual_seed(int(seed)))
-        hold = perm[:n_hold].sort().values
-        train = perm[n_hold:].sort().values
-        return self.subset(train), self.subset(hold)
+        generator = torch.Generator().manual_seed(int(seed))
+        held = torch.zeros(E, dtype=torch.bool)
+        if by == "episodes":
+            held[torch.randperm(E, generator=generator)[:n_hold]] = True
+        elif by == "latest":
+            held[E - n_hold:] = True
+        else:
+            ids = self.episode_policy_ids
+            policies = ids.unique()
+            if len(policies) < 2:
+                raise ValueError(f"split(by='policies') needs episodes of at least 2 behaviour policies "
+                                 f"(policy_id), the dataset has {len(policies)}")
+            policies = policies[torch.randperm(len(policies), generator=generator)]
+            episodes_so_far = torch.cumsum((ids[None, :] == policies[:, None]).sum(-1), 0)
+            n_policies = min(int((episodes_so_far < n_hold).sum()) + 1, len(policies) - 1)
+            held = torch.isin(ids, policies[:n_policies])
+        return self.subset(torch.nonzero(~held).squeeze(-1)), self.subset(torch.nonzero(held).squeeze(-1))
 
     # ------------------------------------------------------------------ padded episodes
     @property

@@ -7,6 +7,7 @@ import math
 
 from torchrl.record.loggers import Logger
 
+from torchrl_pcm.data.dataset import HOLDOUT_SPLITS
 from torchrl_pcm.objectives import ROLLOUT_ENCODERS
 
 __all__ = ["TrainingConfig"]
@@ -43,7 +44,12 @@ class TrainingConfig:
         max_time_s: optional wall-clock budget; training stops after it.
         eval_every: updates between holdout evaluations.
         patience: holdout evaluations without improvement before stopping.
-        holdout_fraction: fraction of episodes held out (split by episode, seeded).
+        holdout_fraction: fraction of episodes held out (seeded).
+        holdout_split: what is held out (``TrajectoryDataset.split(by=)``): ``"episodes"``
+            (default) random episodes, ``"policies"`` every episode of random behaviour policies
+            (the holdout then scores policies the model did not train on, as OPE does), or
+            ``"latest"`` the dataset's last episodes (a training run's latest policies; the same
+            for every seed).
         action_weight, dynamics_loss, rollout_steps, rollout_weight, rollout_stride, action_stride:
             passed to :class:`~torchrl_pcm.PCMLoss`; ``rollout_steps=k > 1`` adds a loss on the
             model's own open-loop predictions up to ``k`` steps ahead (the default 1: the paper's
@@ -121,6 +127,7 @@ class TrainingConfig:
     eval_every: int = 200
     patience: int = 8
     holdout_fraction: float = 0.1
+    holdout_split: str = "episodes"
     action_weight: float = 0.01
     dynamics_loss: str = "nll"
     rollout_steps: int = 1
@@ -195,6 +202,9 @@ class TrainingConfig:
         if self.rollout_encoder not in ROLLOUT_ENCODERS:
             raise ValueError(f"TrainingConfig.rollout_encoder must be one of {ROLLOUT_ENCODERS}, "
                              f"got {self.rollout_encoder!r}")
+        if self.holdout_split not in HOLDOUT_SPLITS:
+            raise ValueError(f"TrainingConfig.holdout_split must be one of {HOLDOUT_SPLITS}, "
+                             f"got {self.holdout_split!r}")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"TrainingConfig.lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
         w = self.encoder_warmup

@@ -68,14 +68,14 @@ class HoldoutMixin:
         if self.holdout_data is not None:
             return self.holdout_data[start:start + size]
         stop = min(start + size, len(self._holdout_lengths))
-        batch = self._holdout_set.episodes(torch.arange(start, stop), length=int(self._holdout_lengths.max()))
+        batch = self.holdout_set.episodes(torch.arange(start, stop), length=int(self._holdout_lengths.max()))
         return batch.to(self.device)
 
     def _holdout_episodes(self) -> TensorDictBase:
         """Every holdout episode, padded (a memory-mapped dataset's are gathered for the call)."""
         if self.holdout_data is not None:
             return self.holdout_data
-        return self._holdout_set.episodes().to(self.device)
+        return self.holdout_set.episodes().to(self.device)
 
     def _evaluate(self) -> bool:
         """Score the holdout; keep each member's best weights; True when patience is exhausted."""

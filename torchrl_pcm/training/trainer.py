@@ -102,14 +102,13 @@ class WorldModelTrainer(HoldoutMixin, CheckpointMixin):
         # the holdout score is one-step: the open-loop term (rollout_steps > 1) would only cost time
         self._holdout_loss = self._make_loss(rollout_steps=1)
         self.optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-        train_set, holdout_set = dataset.split(config.holdout_fraction, seed=config.seed)
+        train_set, holdout_set = dataset.split(config.holdout_fraction, seed=config.seed, by=config.holdout_split)
+        #: the held-out episodes (a dataset: their info and policy ids), which the scores are computed on
+        self.holdout_set = holdout_set
         self.device = next(model.parameters()).device
-        if isinstance(holdout_set, MemmapTrajectoryDataset):
-            # larger than memory, maybe: every evaluation gathers its batches from the files
-            self.holdout_data, self._holdout_set = None, holdout_set
-        else:
-            self.holdout_data = holdout_set.episodes(range(holdout_set.num_episodes)).to(self.device)
-            self._holdout_set = None
+        # a memory-mapped holdout may be larger than memory: every evaluation gathers its batches from the files
+        self.holdout_data = (None if isinstance(holdout_set, MemmapTrajectoryDataset)
+                             else holdout_set.episodes(range(holdout_set.num_episodes)).to(self.device))
         self._holdout_lengths = holdout_set.episode_lengths
         self.data_fingerprint = data_fingerprint(dataset)
         K = model.ensemble_size
