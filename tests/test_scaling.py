@@ -70,11 +70,12 @@ def test_memmap_dataset_equals_the_in_memory_one(dataset, saved):
     assert (mm.episodes([5, 0, 5]) == dataset.episodes([5, 0, 5])).all()
     assert mm.stats.to_dict() == dataset.stats.to_dict()
     assert data_fingerprint(mm) == data_fingerprint(dataset)
-    (train, hold), (mtrain, mhold) = dataset.split(0.25, seed=3), mm.split(0.25, seed=3)
-    assert isinstance(mtrain, MemmapTrajectoryDataset)
-    for a, b in ((train, mtrain), (hold, mhold)):
-        assert torch.equal(a.episode_bounds, b.episode_bounds) and (a.padded == b.padded).all()
-        assert (a.data == b.data).all() and a.stats.to_dict() == b.stats.to_dict()
+    for by in ("episodes", "policies"):
+        (train, hold), (mtrain, mhold) = dataset.split(0.25, seed=3, by=by), mm.split(0.25, seed=3, by=by)
+        assert isinstance(mtrain, MemmapTrajectoryDataset)
+        for a, b in ((train, mtrain), (hold, mhold)):
+            assert torch.equal(a.episode_bounds, b.episode_bounds) and (a.padded == b.padded).all()
+            assert (a.data == b.data).all() and a.stats.to_dict() == b.stats.to_dict()
     mm.data["observation"].add_(1.0)  # a copy-on-write map: the files never change
     assert digest(saved) == before
 
