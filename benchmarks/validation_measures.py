@@ -4,16 +4,16 @@
 
 Reads finished benchmark runs (``torchrl-pcm benchmark ... --out DIR``; ensemble runs give one
 point per member and seed, single-model runs one per seed). For every saved model it recomputes,
-on the holdout episodes its training held out (the run's split: seed and holdout_split), the one-step dynamics MSE that
-early stopping uses today, the open-loop replay errors of
+on the holdout episodes its training held out (the run's split: its seed and ``holdout_split``),
+the one-step dynamics MSE that early stopping uses today, the open-loop replay errors of
 :func:`torchrl_pcm.training.validation.replay_errors` (each whole episode from its start) and the
 k-step open-loop MSE (``PCMLoss(rollout_steps=k)``'s chains from every 5th step, the encoder
 reading the real history; ``--horizons``), with ``--behaviour-snapshots`` the behaviour value
 error (closed loop: each held-out episode's own behaviour policy, saved by
 ``collect_sac_run(snapshot_dir=)``, rolled out in the model as OPE rolls out a target, against
-that episode's real discounted return; normalised as OPE's error), and correlates each with the model's
-normalised absolute OPE error on the run's targets (Spearman over all points, and the mean of the
-per-seed Spearman). Prints a markdown table. The true values are read only to score the
+that episode's real discounted return; normalised as OPE's error), and correlates each with the
+model's normalised absolute OPE error on the run's targets (Spearman over all points, and the
+mean of the per-seed Spearman). Prints a markdown table. The true values are read only to score the
 measures, never to choose anything.
 """
 
