@@ -13,7 +13,8 @@ error (closed loop: each held-out episode's own behaviour policy, saved by
 ``collect_sac_run(snapshot_dir=)``, rolled out in the model as OPE rolls out a target, against
 that episode's real discounted return; normalised as OPE's error), and correlates each with the
 model's normalised absolute OPE error on the run's targets (Spearman over all points, and the
-mean of the per-seed Spearman). Prints a markdown table. The true values are read only to score the
+mean of the per-seed Spearman). Prints a markdown table, and a second one: the OPE error of the model each
+measure would choose among each run's seeds. The true values are read only to score the
 measures, never to choose anything.
 """
 
@@ -124,6 +125,7 @@ def main():
     print("|---|---|---|" + "---|" * len(measures))
     pooled = {kind: [] for kind in args.methods}
     run_means = []  # one point per (run, method): the means over its models
+    run_points = []  # each (run, method)'s points
     for run in args.runs:
         for kind in args.methods:
             if not list(run.glob(f"seed*/{kind.lower()}.pt")):
@@ -135,6 +137,7 @@ def main():
                 saved.write_text(json.dumps(pts, indent=1))
             print(row(run.name, kind, pts, measures), flush=True)
             pooled[kind] += pts
+            run_points.append(pts)
             run_means.append({m: float(np.mean([p[m] for p in pts])) for m in ["ope_error", *measures]})
     if args.pool:
         pooled["all"] = [p for kind in args.methods for p in pooled[kind]]
@@ -143,8 +146,25 @@ def main():
                 print(row("all runs", kind, pts, measures), flush=True)
         # one point per run (a seed of its own, so no per-seed column)
         print(row("run means", "all", [{**p, "seed": i} for i, p in enumerate(run_means)], measures))
+    print()
+    print(picks_table(run_points, measures))
     if args.plot:
         plot(pooled, measures, args.plot)
+
+
+def picks_table(run_points: list[list[dict]], measures: list[str]) -> str:
+    """Each measure used to choose one model per run: the OPE error of the run's model with the
+    lowest value, averaged over the runs with several models, beside the run's mean (a model
+    chosen at random) and its lowest (an oracle)."""
+    runs = [pts for pts in run_points if len(pts) > 1]
+    if not runs:
+        return "(no run has several models to choose from)"
+    mean = np.mean([np.mean([p["ope_error"] for p in pts]) for pts in runs])
+    best = np.mean([min(p["ope_error"] for p in pts) for pts in runs])
+    picked = [np.mean([min(pts, key=lambda p: p[m])["ope_error"] for pts in runs]) for m in measures]
+    return ("| runs | OPE error: any model (mean) | the best (oracle) | " + " | ".join(f"picked by {m}" for m in measures)
+            + " |\n|---|---|---|" + "---|" * len(measures) + f"\n| {len(runs)} | {mean:.3f} | {best:.3f} | "
+            + " | ".join(f"{v:.3f}" for v in picked) + " |")
 
 
 def plot(pooled: dict[str, list[dict]], measures: list[str], path: Path) -> None:
