@@ -84,7 +84,7 @@ def _add_policy_args(p, help_: str) -> None:
 def _add_batch_args(p) -> None:
     """Which episodes train, how batches are made and their shape, the learning-rate schedule and
     the loss's horizon: ``train`` and ``benchmark``."""
-    from torchrl_pcm.data.dataset import HOLDOUT_SPLITS
+    from torchrl_pcm.data.splits import HOLDOUT_SPLITS
     from torchrl_pcm.objectives import ROLLOUT_ENCODERS
     from torchrl_pcm.training.config import BATCH_COMPOSITIONS, LR_SCHEDULES, TrainingConfig
 

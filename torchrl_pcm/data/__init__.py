@@ -11,7 +11,6 @@ import importlib
 from torchrl_pcm.data.collect import collect, collect_seeds
 from torchrl_pcm.data.dataset import (
     EPISODE_INDEX_KEY,
-    HOLDOUT_SPLITS,
     MASK_KEY,
     TIME_KEY,
     VALID_NEXT_KEY,
@@ -22,6 +21,7 @@ from torchrl_pcm.data.info import DatasetInfo
 from torchrl_pcm.data.memmap import MemmapTrajectoryDataset
 from torchrl_pcm.data.replay_run import collect_training_run
 from torchrl_pcm.data.sac_run import collect_sac_run
+from torchrl_pcm.data.splits import HOLDOUT_SPLITS
 from torchrl_pcm.data.writer import DatasetWriter
 
 __all__ = [

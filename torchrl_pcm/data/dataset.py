@@ -1,9 +1,9 @@
 """TrajectoryDataset: validated transitions grouped into episodes, with the views a PCM needs.
 
 The concepts live in their own modules: :mod:`~torchrl_pcm.data.validation` (the checks),
-:mod:`~torchrl_pcm.data.adapters` (replay buffers, D4RL, Minari) and
-:mod:`~torchrl_pcm.data.storage` (save/load); this module holds the dataset itself (episodes,
-statistics, splits, padding).
+:mod:`~torchrl_pcm.data.adapters` (replay buffers, D4RL, Minari),
+:mod:`~torchrl_pcm.data.storage` (save/load) and :mod:`~torchrl_pcm.data.splits` (which episodes
+are held out); this module holds the dataset itself (episodes, statistics, splits, padding).
 """
 
 from __future__ import annotations
@@ -20,12 +20,12 @@ from tensordict import TensorDict, TensorDictBase
 
 from torchrl_pcm import keys
 from torchrl_pcm.data.info import DatasetInfo
+from torchrl_pcm.data.splits import held_out_episodes
 from torchrl_pcm.data.stats import DatasetStats, compute_stats
 from torchrl_pcm.data.validation import MissingKeyError, validate_transitions
 
 __all__ = [
     "EPISODE_INDEX_KEY",
-    "HOLDOUT_SPLITS",
     "MASK_KEY",
     "TIME_KEY",
     "VALID_NEXT_KEY",
@@ -38,9 +38,6 @@ MASK_KEY = keys.MASK
 VALID_NEXT_KEY = keys.VALID_NEXT
 TIME_KEY = ("pcm", "t")
 EPISODE_INDEX_KEY = ("pcm", "episode_index")
-
-#: what :meth:`TrajectoryDataset.split` can hold out (its ``by=``)
-HOLDOUT_SPLITS = ("episodes", "policies", "latest")
 
 _EPISODE_KEYS = (
     "observation",
@@ -272,8 +269,8 @@ class TrajectoryDataset:
             holdout_fraction: share of episodes in the holdout (rounded, then clamped to
                 ``[1, E - 1]``).
             seed: seed of the episode (or policy) permutation.
-            by: what is held out (:data:`HOLDOUT_SPLITS`): ``"episodes"`` (default), random
-                episodes; ``"policies"``, every episode of random behaviour policies (``policy_id``),
+            by: what is held out (:data:`~torchrl_pcm.data.splits.HOLDOUT_SPLITS`):
+                ``"episodes"`` (default), random episodes; ``"policies"``, every episode of random behaviour policies (``policy_id``),
                 added until their episodes reach the fraction, and at least one policy each side,
                 so the holdout scores a model on policies it did not train on, as OPE does;
                 ``"latest"``, the last episodes in the dataset's order (``seed`` unused): for a
@@ -283,30 +280,7 @@ class TrajectoryDataset:
             >>> # train, holdout = ds.split(0.1, seed=0)
             >>> # train, holdout = ds.split(0.1, by="latest")  # a replay run's last 10%
         """
-        E = self.num_episodes
-        if E < 2:
-            raise ValueError(f"split needs at least 2 episodes, the dataset has {E}")
-        if not 0.0 < holdout_fraction < 1.0:
-            raise ValueError(f"holdout_fraction must be in (0, 1), got {holdout_fraction}")
-        if by not in HOLDOUT_SPLITS:
-            raise ValueError(f"split(by=) must be one of {HOLDOUT_SPLITS}, got {by!r}")
-        n_hold = min(max(round(E * holdout_fraction), 1), E - 1)
-        generator = torch.Generator().manual_seed(int(seed))
-        held = torch.zeros(E, dtype=torch.bool)
-        if by == "episodes":
-            held[torch.randperm(E, generator=generator)[:n_hold]] = True
-        elif by == "latest":
-            held[E - n_hold:] = True
-        else:
-            ids = self.episode_policy_ids
-            policies = ids.unique()
-            if len(policies) < 2:
-                raise ValueError(f"split(by='policies') needs episodes of at least 2 behaviour policies "
-                                 f"(policy_id), the dataset has {len(policies)}")
-            policies = policies[torch.randperm(len(policies), generator=generator)]
-            episodes_so_far = torch.cumsum((ids[None, :] == policies[:, None]).sum(-1), 0)
-            n_policies = min(int((episodes_so_far < n_hold).sum()) + 1, len(policies) - 1)
-            held = torch.isin(ids, policies[:n_policies])
+        held = held_out_episodes(self.episode_policy_ids, holdout_fraction, seed, by)
         return self.subset(torch.nonzero(~held).squeeze(-1)), self.subset(torch.nonzero(held).squeeze(-1))
 
     # ------------------------------------------------------------------ padded episodes

@@ -7,7 +7,7 @@ import math
 
 from torchrl.record.loggers import Logger
 
-from torchrl_pcm.data.dataset import HOLDOUT_SPLITS
+from torchrl_pcm.data.splits import HOLDOUT_SPLITS
 from torchrl_pcm.objectives import ROLLOUT_ENCODERS
 
 __all__ = ["TrainingConfig"]
