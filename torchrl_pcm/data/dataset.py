@@ -270,9 +270,10 @@ class TrajectoryDataset:
                 ``[1, E - 1]``).
             seed: seed of the episode (or policy) permutation.
             by: what is held out (:data:`~torchrl_pcm.data.splits.HOLDOUT_SPLITS`):
-                ``"episodes"`` (default), random episodes; ``"policies"``, every episode of random behaviour policies (``policy_id``),
-                added until their episodes reach the fraction, and at least one policy each side,
-                so the holdout scores a model on policies it did not train on, as OPE does;
+                ``"episodes"`` (default), random episodes; ``"policies"``, every episode of
+                random behaviour policies (``policy_id``), added until their episodes reach the
+                fraction, and at least one policy each side, so the holdout scores a model on
+                policies it did not train on, as OPE does;
                 ``"latest"``, the last episodes in the dataset's order (``seed`` unused): for a
                 training run's data (``info.source == "training_run"``), its latest policies.
 
