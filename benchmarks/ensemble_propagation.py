@@ -37,12 +37,13 @@ from torchrl_pcm.world_model import PolicyConditionedWorldModel
 WAYS = ("trajectory", "step", "mean")
 
 
-def estimates_per_way(model, policies, **kwargs) -> dict:
-    """``{way: {name: ValueEstimate}}``. Every way's interval comes from the trajectory way's own
-    rollouts (as ``evaluate(member_intervals=True)`` gives it), which are run once."""
+def estimates_per_way(model, policies, ways=WAYS, **kwargs) -> dict:
+    """``{way: {name: ValueEstimate}}`` for ``trajectory`` and the other ``ways``. Every way's
+    interval comes from the trajectory way's own rollouts (as ``evaluate(member_intervals=True)``
+    gives it), which are run once."""
     each = evaluate(model, policies, member_sampling="trajectory", **kwargs)
     out = {"trajectory": each}
-    for way in WAYS[1:]:
+    for way in (w for w in ways if w != "trajectory"):
         est = evaluate(model, policies, member_sampling=way, member_intervals=False, **kwargs)
         out[way] = {n: e.with_member_spread(each[n]) for n, e in est.items()}
     return out

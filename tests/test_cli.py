@@ -247,3 +247,30 @@ def test_an_ensemble_trained_from_the_cli_reports_epistemic_intervals(dataset_di
     expected = evaluate(PolicyConditionedWorldModel.load(model), dict([make_policy("zero", "Hopper-v5")]),
                         num_rollouts=3, max_steps=20, member_sampling="trajectory", progress=False)["zero"]
     assert entry["value"] == pytest.approx(expected.value, rel=1e-5)
+
+
+def test_models_of_several_seeds_evaluate_as_one_ensemble(dataset_dir, model_file, tmp_path, capsys):
+    other = tmp_path / "seed1.pt"
+    assert main(["train", "--data", str(dataset_dir), "--out", str(other), *TINY_TRAIN, "--seed", "1"]) == 0
+    common = ["--policy", "zero", "--num-rollouts", "3", "--max-steps", "20", "--quiet"]
+    each = []
+    for path in (model_file, other):
+        out = tmp_path / f"{path.stem}.json"
+        assert main(["evaluate", "--model", str(path), *common, "--json", str(out)]) == 0
+        each.append(json.loads(out.read_text())["zero"]["value"])
+    out = tmp_path / "both.json"
+    assert main(["evaluate", "--model", str(model_file), str(other), *common,
+                 "--member-sampling", "trajectory", "--json", str(out)]) == 0
+    entry = json.loads(out.read_text())["zero"]
+    assert entry["member_values"] == pytest.approx(each, rel=1e-5, abs=1e-4)
+    assert entry["total_low"] < entry["value"] < entry["total_high"]
+    # a model of other data cannot join: its statistics differ, and the message names the files
+    data2 = tmp_path / "data2"
+    assert main(["collect", "--env", "Hopper-v5", "--policy", "random", "--episodes", "2", "--max-steps", "15",
+                 "--out", str(data2), "--quiet"]) == 0
+    stranger = tmp_path / "stranger.pt"
+    assert main(["train", "--data", str(data2), "--out", str(stranger), *TINY_TRAIN]) == 0
+    capsys.readouterr()
+    assert main(["evaluate", "--model", str(model_file), str(stranger), *common]) == 2
+    err = capsys.readouterr().err
+    assert "stranger.pt" in err and "other data" in err

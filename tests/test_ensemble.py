@@ -371,3 +371,44 @@ def test_ensemble_settings_that_cannot_work_are_refused_with_the_way_out():
                  "terminated": torch.zeros(6, 8, 1, dtype=torch.bool)}}).reshape(-1).exclude("pcm")
     with pytest.raises(ValueError, match="num_elites=4 exceeds the model's ensemble_size=3"):
         WorldModelTrainer(model, data, TrainingConfig(num_elites=4, logger=None, progress=False))
+
+
+def test_models_trained_apart_join_into_one_ensemble_whose_members_are_those_models():
+    # three "seeds": two single models and a two-member ensemble, as separate runs would save them
+    parts = [ensemble(k=1), ensemble(k=2), ensemble(k=1)]
+    for i, part in enumerate(parts):
+        torch.manual_seed(10 + i)
+        part.load_state_dict({n: torch.randn_like(v) * 0.3 if n in part.member_parameter_names() else v
+                              for n, v in part.state_dict().items()})
+    joined = PolicyConditionedWorldModel.from_members(parts)
+    assert joined.ensemble_size == 4
+    policy = TensorDictModule(torch.nn.Linear(OBS, ACT), ["observation"], ["action"])
+    kwargs = dict(num_rollouts=3, max_steps=10, initial_observations=torch.randn(4, OBS) * 0.3,
+                  progress=False, seed=1)
+    alone = [v for p in parts for v in (evaluate(p, {"lin": policy}, member_sampling="trajectory", **kwargs)["lin"].member_values
+                                       or [evaluate(p, {"lin": policy}, **kwargs)["lin"].value])]
+    est = evaluate(joined, {"lin": policy}, member_sampling="trajectory", **kwargs)["lin"]
+    torch.testing.assert_close(torch.tensor(est.member_values), torch.tensor(alone), rtol=1e-5, atol=1e-4)
+    # and back: selecting the members again gives the original weights
+    again = PolicyConditionedWorldModel.from_members([joined.select_members([k]) for k in range(4)])
+    for name, value in joined.state_dict().items():
+        assert torch.equal(again.state_dict()[name], value), name
+    parts[1].env_id = "Swimmer-v5"  # the task of whichever model records one
+    assert PolicyConditionedWorldModel.from_members(parts).env_id == "Swimmer-v5"
+
+
+def test_models_that_cannot_share_an_ensemble_are_refused_by_name():
+    a = ensemble(k=1)
+    with pytest.raises(ValueError, match="non-empty list"):
+        PolicyConditionedWorldModel.from_members([])
+    wider = PolicyConditionedWorldModel(WorldModelConfig(OBS, ACT, hidden_size=32))
+    with pytest.raises(ValueError, match=r"model 1 has another architecture.*hidden_size"):
+        PolicyConditionedWorldModel.from_members([a, wider])
+    other_data = ensemble(k=1)
+    other_data.obs_mean += 0.5
+    with pytest.raises(ValueError, match=r"model 1's 'obs_mean' differs.*other data"):
+        PolicyConditionedWorldModel.from_members([a, other_data])
+    a.env_id, b = "Hopper-v5", ensemble(k=1)
+    b.env_id = "HalfCheetah-v5"
+    with pytest.raises(ValueError, match="model 1 models 'HalfCheetah-v5'"):
+        PolicyConditionedWorldModel.from_members([a, b])

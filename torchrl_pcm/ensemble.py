@@ -10,14 +10,19 @@ A model with ``ensemble_size = K`` keeps every weight as ``[K, ...]`` and its la
 - ``member`` indices ``[*B]``: row ``i`` uses member ``member[i]`` (imagined rollouts, where a
   row follows one member for its whole length and finished rows leave the batch). Rows are
   gathered into ``[K, max rows per member]`` (zero-padded) and scattered back.
+
+:func:`select_members` and :func:`stack_members` take members out of a model and put models'
+members together (the model's ``select_members`` / ``from_members``).
 """
 
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 from torch.nn import functional as F
 
-__all__ = ["MemberLayout"]
+__all__ = ["MemberLayout", "select_members", "stack_members"]
 
 
 class MemberLayout:
@@ -89,3 +94,49 @@ class MemberLayout:
             view = per_member.reshape(self.ensemble_size, *([1] * (len(self.batch_shape) - 1)), *event)
             return view.expand(*self.batch_shape, *event)
         return per_member[self.member].reshape(*self.batch_shape, *event)
+
+
+def select_members(model, indices):
+    """A new model of ``model``'s class made of the given members, in that order."""
+    idx = torch.as_tensor(list(indices), dtype=torch.long)
+    if idx.numel() == 0 or int(idx.min()) < 0 or int(idx.max()) >= model.ensemble_size:
+        raise ValueError(f"member indices must be a non-empty subset of range({model.ensemble_size}), "
+                         f"got {idx.tolist()}")
+    members = set(model.member_parameter_names())
+    out = type(model)(dataclasses.replace(model.config, ensemble_size=idx.numel()))
+    out.load_state_dict({k: v.index_select(0, idx.to(v.device)) if k in members else v
+                         for k, v in model.state_dict().items()})
+    out.env_id = model.env_id
+    out.initial_observations = model.initial_observations
+    return out.to(model.action_low.device).train(model.training)
+
+
+def stack_members(cls, models):
+    """One ``cls`` ensemble of every member of ``models``, in order; ``ValueError`` names what
+    keeps them apart (another architecture, other normalisation statistics, another task)."""
+    models = list(models)
+    if not models or not all(isinstance(m, cls) for m in models):
+        raise ValueError(f"from_members needs a non-empty list of {cls.__name__}, got "
+                         f"{[type(m).__name__ for m in models]}")
+    first = models[0]
+    shared = dataclasses.replace(first.config, ensemble_size=1)
+    members = set(first.member_parameter_names())
+    states = [m.state_dict() for m in models]
+    for i, (m, state) in enumerate(zip(models, states)):
+        if dataclasses.replace(m.config, ensemble_size=1) != shared:
+            differ = [f.name for f in dataclasses.fields(shared) if getattr(m.config, f.name) != getattr(shared, f.name)]
+            raise ValueError(f"model {i} has another architecture than model 0 (config fields {differ}); "
+                             "an ensemble's members share one")
+        for name, value in state.items():
+            # float tolerance: the same data's statistics, computed in another order (a memmap), may round apart
+            if name not in members and not torch.allclose(value.cpu(), states[0][name].cpu(), rtol=1e-5, atol=1e-7):
+                raise ValueError(f"model {i}'s {name!r} differs from model 0's: they normalise with other "
+                                 "statistics, so they were trained on other data; an ensemble has one normalisation")
+        if m.env_id and first.env_id and m.env_id != first.env_id:
+            raise ValueError(f"model {i} models {m.env_id!r}, model 0 models {first.env_id!r}")
+    out = cls(dataclasses.replace(first.config, ensemble_size=sum(m.ensemble_size for m in models)))
+    out.load_state_dict({name: torch.cat([s[name].cpu() for s in states]) if name in members else value
+                         for name, value in states[0].items()})
+    out.env_id = next((m.env_id for m in models if m.env_id), None)
+    out.initial_observations = first.initial_observations
+    return out.to(first.action_low.device).train(first.training)

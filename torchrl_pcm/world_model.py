@@ -9,7 +9,6 @@ the state advances with ``(normalised s_t, a_t)``. Sequence mode (training) and 
 
 from __future__ import annotations
 
-import dataclasses
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -28,7 +27,7 @@ from torchrl_pcm.checkpoint import (  # noqa: F401 (importable here, as before)
     checkpoint_payload,
     model_from_payload,
 )
-from torchrl_pcm.ensemble import MemberLayout
+from torchrl_pcm.ensemble import MemberLayout, select_members, stack_members
 from torchrl_pcm.fileio import atomic_torch_save, read_checkpoint
 from torchrl_pcm.keys import EMBEDDING, HIDDEN, MEMBER, TERMINATION_PROB
 from torchrl_pcm.model_config import WorldModelConfig
@@ -335,20 +334,23 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
         Examples:
             >>> ens = PolicyConditionedWorldModel(WorldModelConfig(obs_dim=3, act_dim=1, ensemble_size=3))
             >>> one = ens.select_members([2])
-            >>> one.ensemble_size, bool((one.dynamics.input_layer.weight[0] == ens.dynamics.input_layer.weight[2]).all())
+            >>> one.ensemble_size, torch.equal(one.dynamics.input_layer.weight[0], ens.dynamics.input_layer.weight[2])
             (1, True)
         """
-        idx = torch.as_tensor(list(indices), dtype=torch.long)
-        if idx.numel() == 0 or int(idx.min()) < 0 or int(idx.max()) >= self.ensemble_size:
-            raise ValueError(f"member indices must be a non-empty subset of range({self.ensemble_size}), "
-                             f"got {idx.tolist()}")
-        members = set(self.member_parameter_names())
-        model = type(self)(dataclasses.replace(self.config, ensemble_size=idx.numel()))
-        model.load_state_dict({k: v.index_select(0, idx.to(v.device)) if k in members else v
-                               for k, v in self.state_dict().items()})
-        model.env_id = self.env_id
-        model.initial_observations = self.initial_observations
-        return model.to(self.action_low.device).train(self.training)
+        return select_members(self, indices)
+
+    @classmethod
+    def from_members(cls, models: Sequence[PolicyConditionedWorldModel]) -> PolicyConditionedWorldModel:
+        """One ensemble of the members of ``models`` (trained apart: per seed, on several machines), in
+        order; the inverse of :meth:`select_members`. Same ``config`` but ``ensemble_size``, same data.
+
+        Examples:
+            >>> a, b = (PolicyConditionedWorldModel(WorldModelConfig(obs_dim=3, act_dim=1)) for _ in "ab")
+            >>> ens = PolicyConditionedWorldModel.from_members([a, b])
+            >>> ens.ensemble_size, torch.equal(ens.decoder.input_layer.weight[1], b.decoder.input_layer.weight[0])
+            (2, True)
+        """
+        return stack_members(cls, models)
 
     # ------------------------------------------------------------------ persistence
     def checkpoint_dict(self, state_dict: Mapping | None = None) -> dict:
@@ -375,10 +377,8 @@ class PolicyConditionedWorldModel(TensorDictModuleBase):
     def load(cls, path: str | os.PathLike, map_location=None) -> PolicyConditionedWorldModel:
         """Load a model saved by :meth:`save` (or a trainer checkpoint).
 
-        Raises:
-            FileNotFoundError: no such file.
-            ValueError: the file is corrupt, not a checkpoint, or of an incompatible version;
-                the message names the file.
+        Raises ``FileNotFoundError`` (no such file) or a ``ValueError`` that names the file (corrupt,
+        not a checkpoint, or of an incompatible version).
 
         Examples:
             >>> import tempfile, os

@@ -262,11 +262,15 @@ def _model_and_env(args):
 
     if args.workers is not None and not args.ray:
         raise ValueError("--workers needs --ray local|ADDRESS (the policies run on Ray workers)")
-    model = PolicyConditionedWorldModel.load(args.model)
+    models = [PolicyConditionedWorldModel.load(path) for path in args.model]
+    try:
+        model = models[0] if len(models) == 1 else PolicyConditionedWorldModel.from_members(models)
+    except ValueError as e:  # its "model i" means the i-th file
+        raise ValueError(f"--model {' '.join(args.model)}: {e}") from None
     env_id = args.env or model.env_id
     if env_id is None:
-        raise ValueError(f"{args.model} does not record its task; pass --env ENV")
-    check_model_matches_env(model, env_id, f"model {args.model}")
+        raise ValueError(f"{' '.join(args.model)} does not record its task; pass --env ENV")
+    check_model_matches_env(model, env_id, f"model {' '.join(args.model)}")
     return model, env_id
 
 
@@ -298,7 +302,7 @@ def _ope_kwargs(args, model, env_id) -> dict:
 
         kwargs["initial_observations"] = observations_from_env(make_env(env_id), args.num_rollouts, seed=args.seed)
     elif model.initial_observations is None:
-        raise ValueError(f"{args.model} holds no initial states; pass --data DIR or --real-starts")
+        raise ValueError(f"{' '.join(args.model)} holds no initial states; pass --data DIR or --real-starts")
     return kwargs
 
 

@@ -301,7 +301,9 @@ def build_parser() -> argparse.ArgumentParser:
     def add_ope(p):
         from torchrl_pcm.envs.step import MEMBER_SAMPLING
 
-        p.add_argument("--model", required=True, help="a model file from `train`")
+        p.add_argument("--model", required=True, nargs="+", metavar="FILE",
+                       help="a model file from `train`; several (e.g. one per training seed) act as one "
+                            "ensemble of their members, with a model-error interval")
         _add_policy_args(p, "a target policy (repeatable; syntax below)")
         p.add_argument("--env", default=None, help="gymnasium id (default: the one the model was trained on)")
         p.add_argument("--num-rollouts", "--rollouts", type=_positive_int, default=10, help="imagined rollouts per policy")

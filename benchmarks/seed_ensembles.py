@@ -1,0 +1,149 @@
+"""Models trained apart, one per seed, joined into one ensemble: is it better than its members,
+and do its intervals cover the truth?
+
+    PYTHONPATH=. python benchmarks/seed_ensembles.py /tmp/sacrep/pcm-8000 /tmp/sacrep/pam-8000 --data /tmp/cal/hc-sac/data --plot p.png
+
+Reads finished single-model runs (``torchrl-pcm benchmark --out DIR`` with two or more seeds) and
+joins each method's seed models into one ensemble with
+:meth:`~torchrl_pcm.PolicyConditionedWorldModel.from_members` (what ``torchrl-pcm evaluate
+--model a.pt b.pt c.pt`` does). It rolls the ensemble out two ways (``member_sampling``):
+``trajectory``, each rollout following one member and the value the members' mean (the average of
+the seeds' estimates), and ``mean``, the members' mean prediction at each step (``evaluate``'s
+default). For each it prints, beside the seeds' own errors (from ``results.json``), the OPE error,
+Spearman, regret@1, the coverage and width of the 90% total interval, and the members' error
+correlation over targets; then each target's truth against the ensemble's interval. The rollouts
+use the run's first seed. The ensemble's training cost is the sum of its members' CPU-s.
+Scores are kept in ``RUN/seed_ensemble.json`` and read back on the next call.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from benchmarks._tables import cell, data_folders, save_figure
+from benchmarks.ensemble_propagation import _ope_kwargs, estimates_per_way
+from torchrl_pcm.benchmark import make_policies
+from torchrl_pcm.data import TrajectoryDataset
+from torchrl_pcm.metrics import absolute_error, calibration, rank_correlation, regret_at_k
+from torchrl_pcm.world_model import PolicyConditionedWorldModel
+
+WAYS = ("trajectory", "mean")
+
+
+def score_run(run: Path, dataset: TrajectoryDataset) -> dict:
+    """``{method: {...}}`` for one run: the seeds' own errors and CPU-s, each way's scores of the
+    joined ensemble and its per-target intervals."""
+    results = json.loads((run / "results.json").read_text())
+    c, names = results["config"], sorted(results["true_values"])
+    truth = [results["true_values"][n]["value"] for n in names]
+    targets = make_policies(names, c["env_id"], c["policy_dir"])
+    out = {}
+    for kind, by_seed in results["training"].items():
+        if kind == "FQE":
+            continue
+        seeds = sorted(by_seed, key=int)
+        if len(seeds) < 2:
+            raise SystemExit(f"{run}: {kind} has one seed; an ensemble of seeds needs two or more")
+        joined = PolicyConditionedWorldModel.from_members(
+            [PolicyConditionedWorldModel.load(run / f"seed{s}" / f"{kind.lower()}.pt") for s in seeds]).eval()
+        estimates = estimates_per_way(joined, targets, ways=WAYS, **_ope_kwargs(c, seeds[0], dataset))
+        ways = {}
+        for way, est in estimates.items():
+            values = [est[n].value for n in names]
+            cal = calibration(truth, [[est[n] for n in names]])
+            ways[way] = {"ope_error": absolute_error(truth, values), "spearman": rank_correlation(truth, values),
+                         "regret@1": regret_at_k(truth, values, 1), "coverage": cal["coverage"],
+                         "width": cal["width"], "member_error": cal["member_absolute_error"],
+                         "error_correlation": cal["member_error_correlation"],
+                         "intervals": {n: [est[n].value, *est[n].interval()] for n in names}}
+        out[kind] = {"seeds": seeds, "updates": by_seed[seeds[0]]["updates"],
+                     "cpu_s": [by_seed[s]["train_cpu_s"] for s in seeds],
+                     "seed_errors": results["summary"][kind]["absolute_error"]["per_seed"],
+                     "truth": dict(zip(names, truth)), "ways": ways}
+        print(f"{run.name} {kind}: {len(seeds)} seeds joined, OPE error "
+              + ", ".join(f"{w} {ways[w]['ope_error']:.3f}" for w in WAYS), flush=True)
+    return out
+
+
+def report(runs: dict[Path, dict]) -> None:
+    print("\n| run | method | seeds | updates | training CPU-s (sum) | seeds' own error | ensemble error "
+          "(trajectory / mean) | Spearman | regret@1 | coverage | width / value range | members' error correlation |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for run, scored in runs.items():
+        for kind, s in scored.items():
+            w = s["ways"]
+
+            def both(key, fmt=".3f", _w=w):
+                return " / ".join(f"{_w[way][key]:{fmt}}" for way in WAYS)
+
+            print(f"| {run.name} | {kind} | {len(s['seeds'])} | {s['updates']} | {sum(s['cpu_s']):.0f} "
+                  f"| {cell(s['seed_errors'])} | {both('ope_error')} | {both('spearman', '.2f')} "
+                  f"| {both('regret@1')} | {both('coverage', '.2f')} | {both('width', '.2f')} "
+                  f"| {w['trajectory']['error_correlation']:.2f} |")
+    for run, scored in runs.items():
+        for kind, s in scored.items():
+            print(f"\n{run.name} {kind}, `mean`: each target's truth against the ensemble's value and 90% interval\n")
+            print("| target | true value | ensemble value | interval | inside |")
+            print("|---|---|---|---|---|")
+            for name, true in sorted(s["truth"].items(), key=lambda kv: kv[1]):
+                value, low, high = s["ways"]["mean"]["intervals"][name]
+                print(f"| {name} | {true:.0f} | {value:.0f} | [{low:.0f}, {high:.0f}] | {'yes' if low <= true <= high else 'no'} |")
+
+
+def plot(runs: dict[Path, dict], path: Path) -> None:
+    """Per run and method: the seeds' own errors (dots) beside the joined ensemble's, each way."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = [(run, kind) for run, scored in runs.items() for kind in scored]
+    fig, axes = plt.subplots(1, 2, figsize=(13, 5), sharex=True)
+    x = np.arange(len(groups))
+    for (run, kind), xi in zip(groups, x):
+        s = runs[run][kind]
+        axes[0].scatter([xi - 0.2] * len(s["seed_errors"]), s["seed_errors"], color="k", s=12,
+                        label="one seed's model" if xi == 0 else None)
+        for j, way in enumerate(WAYS):
+            axes[0].bar(xi + 0.2 * j, s["ways"][way]["ope_error"], 0.2, color=f"C{j}",
+                        label=f"ensemble of the seeds, {way}" if xi == 0 else None)
+            axes[1].bar(xi + 0.2 * j - 0.1, s["ways"][way]["coverage"], 0.2, color=f"C{j}")
+    axes[1].axhline(0.9, color="grey", ls="--", lw=1, label="nominal 90%")
+    labels = [f"{run.name} ({kind})" for run, kind in groups]
+    for ax in axes:
+        ax.set_xticks(x, labels, fontsize=8, rotation=30, ha="right")
+    axes[0].set(ylabel="normalised abs. error", title="OPE error")
+    axes[1].set(ylabel="share of targets inside", title="coverage of the 90% total interval", ylim=(0, 1.05))
+    axes[0].legend(fontsize=8)
+    axes[1].legend(fontsize=8)
+    save_figure(fig, path)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("runs", type=Path, nargs="+", help="finished single-model benchmark --out folders")
+    parser.add_argument("--data", type=Path, nargs="+",
+                        help="each run's dataset folder, one for all or one per run (default: RUN/data)")
+    parser.add_argument("--plot", type=Path, help="write the figure here")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    runs = {}
+    for run, folder in zip(args.runs, data_folders(parser, args.runs, args.data)):
+        saved = run / "seed_ensemble.json"
+        if saved.is_file():
+            runs[run] = json.loads(saved.read_text())
+        else:
+            runs[run] = score_run(run, TrajectoryDataset.load(folder))
+            saved.write_text(json.dumps(runs[run], indent=1))
+    report(runs)
+    if args.plot:
+        plot(runs, args.plot)
+
+
+if __name__ == "__main__":
+    main()
