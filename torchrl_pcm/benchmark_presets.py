@@ -15,7 +15,7 @@ from torchrl_pcm.policies import make_policy
 from torchrl_pcm.policies.spec import parse_policy_spec
 
 if TYPE_CHECKING:
-    from torchrl_pcm.benchmark import BenchmarkConfig
+    from torchrl_pcm.benchmark_config import BenchmarkConfig
 
 __all__ = ["CPU_MODEL", "PRESETS", "make_policies", "preset", "resolve_spec"]
 
@@ -110,7 +110,7 @@ def preset(name: str, **overrides) -> BenchmarkConfig:
         >>> preset("quickstart", max_updates=20).max_updates
         20
     """
-    from torchrl_pcm.benchmark import BenchmarkConfig  # benchmark imports this module
+    from torchrl_pcm.benchmark_config import BenchmarkConfig  # which imports this module
 
     if name not in PRESETS:
         raise KeyError(f"unknown preset {name!r}; available: {sorted(PRESETS)}")
