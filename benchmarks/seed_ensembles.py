@@ -13,7 +13,13 @@ default). For each it prints, beside the seeds' own errors (from ``results.json`
 Spearman, regret@1, the coverage and width of the 90% total interval, and the members' error
 correlation over targets; then each target's truth against the ensemble's interval. The rollouts
 use the run's first seed. The ensemble's training cost is the sum of its members' CPU-s.
-Scores are kept in ``RUN/seed_ensemble.json`` and read back on the next call.
+
+``--behaviour-snapshots DIR`` (a SAC replay run's actors, ``collect_sac_run(snapshot_dir=)``)
+adds the check a user can make from data alone: on runs whose seeds share one holdout
+(``--holdout-split latest`` or ``policies``), each held-out episode's own policy is evaluated in
+the ensemble (``mean``, sampling as it did) and the interval's coverage of those episodes' real
+returns is printed beside the targets'. Scores are kept in ``RUN/seed_ensemble.json`` and read
+back on the next call.
 """
 
 from __future__ import annotations
@@ -24,20 +30,41 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torchrl.envs.utils import ExplorationType
 
 from benchmarks._tables import cell, data_folders, save_figure
 from benchmarks.ensemble_propagation import _ope_kwargs, estimates_per_way
+from benchmarks.validation_measures import snapshot_policies
 from torchrl_pcm.benchmark import make_policies
 from torchrl_pcm.data import TrajectoryDataset
 from torchrl_pcm.metrics import absolute_error, calibration, rank_correlation, regret_at_k
+from torchrl_pcm.training import TrainingConfig, WorldModelTrainer
+from torchrl_pcm.training.validation import behaviour_estimates
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
 WAYS = ("trajectory", "mean")
 
 
-def score_run(run: Path, dataset: TrajectoryDataset) -> dict:
+def _shares_holdout(run: Path) -> bool:
+    """Whether every seed of a run held out the same episodes (not the default random split)."""
+    config = json.loads((run / "results.json").read_text())["config"]
+    return config.get("holdout_split", "episodes") != "episodes"
+
+
+def behaviour_check(model, dataset, config: dict, seed: int, snapshots: Path) -> dict:
+    """The ensemble's interval on the run's held-out behaviour episodes (one holdout for every seed)."""
+    holdout = WorldModelTrainer(model, dataset, TrainingConfig(seed=seed, holdout_split=config["holdout_split"],
+                                                               logger=None, progress=False)).holdout_set
+    keep, policies = snapshot_policies(holdout, snapshots)
+    real, est = behaviour_estimates(model, holdout.episodes(keep), policies, config["gamma"], seed=seed,
+                                    exploration_type=ExplorationType.RANDOM)
+    inside = [low <= r <= high for r, (low, high) in zip(real.tolist(), (e.interval() for e in est))]
+    return {"coverage": float(np.mean(inside)), "real": real.tolist(), "values": [e.value for e in est]}
+
+
+def score_run(run: Path, dataset: TrajectoryDataset, snapshots: Path | None = None) -> dict:
     """``{method: {...}}`` for one run: the seeds' own errors and CPU-s, each way's scores of the
-    joined ensemble and its per-target intervals."""
+    joined ensemble and its per-target intervals (and the behaviour check, see the module doc)."""
     results = json.loads((run / "results.json").read_text())
     c, names = results["config"], sorted(results["true_values"])
     truth = [results["true_values"][n]["value"] for n in names]
@@ -61,7 +88,9 @@ def score_run(run: Path, dataset: TrajectoryDataset) -> dict:
                          "width": cal["width"], "member_error": cal["member_absolute_error"],
                          "error_correlation": cal["member_error_correlation"],
                          "intervals": {n: [est[n].value, *est[n].interval()] for n in names}}
-        out[kind] = {"seeds": seeds, "updates": by_seed[seeds[0]]["updates"],
+        behaviour = (behaviour_check(joined, dataset, c, int(seeds[0]), snapshots)
+                     if snapshots is not None and _shares_holdout(run) else None)
+        out[kind] = {"seeds": seeds, "updates": by_seed[seeds[0]]["updates"], "behaviour": behaviour,
                      "cpu_s": [by_seed[s]["train_cpu_s"] for s in seeds],
                      "seed_errors": results["summary"][kind]["absolute_error"]["per_seed"],
                      "truth": dict(zip(names, truth)), "ways": ways}
@@ -72,8 +101,9 @@ def score_run(run: Path, dataset: TrajectoryDataset) -> dict:
 
 def report(runs: dict[Path, dict]) -> None:
     print("\n| run | method | seeds | updates | training CPU-s (sum) | seeds' own error | ensemble error "
-          "(trajectory / mean) | Spearman | regret@1 | coverage | width / value range | members' error correlation |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "(trajectory / mean) | Spearman | regret@1 | coverage | width / value range | members' error correlation "
+          "| coverage of held-out behaviour episodes |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for run, scored in runs.items():
         for kind, s in scored.items():
             w = s["ways"]
@@ -84,7 +114,8 @@ def report(runs: dict[Path, dict]) -> None:
             print(f"| {run.name} | {kind} | {len(s['seeds'])} | {s['updates']} | {sum(s['cpu_s']):.0f} "
                   f"| {cell(s['seed_errors'])} | {both('ope_error')} | {both('spearman', '.2f')} "
                   f"| {both('regret@1')} | {both('coverage', '.2f')} | {both('width', '.2f')} "
-                  f"| {w['trajectory']['error_correlation']:.2f} |")
+                  f"| {w['trajectory']['error_correlation']:.2f} "
+                  f"| {'-' if not s.get('behaviour') else format(s['behaviour']['coverage'], '.2f')} |")
     for run, scored in runs.items():
         for kind, s in scored.items():
             print(f"\n{run.name} {kind}, `mean`: each target's truth against the ensemble's value and 90% interval\n")
@@ -130,15 +161,17 @@ def main():
     parser.add_argument("--data", type=Path, nargs="+",
                         help="each run's dataset folder, one for all or one per run (default: RUN/data)")
     parser.add_argument("--plot", type=Path, help="write the figure here")
+    parser.add_argument("--behaviour-snapshots", type=Path, default=None, metavar="DIR",
+                        help="a SAC replay run's actor snapshots: adds the held-out behaviour episodes' coverage")
     args = parser.parse_args()
     torch.set_num_threads(1)
     runs = {}
     for run, folder in zip(args.runs, data_folders(parser, args.runs, args.data)):
         saved = run / "seed_ensemble.json"
-        if saved.is_file():
-            runs[run] = json.loads(saved.read_text())
-        else:
-            runs[run] = score_run(run, TrajectoryDataset.load(folder))
+        runs[run] = json.loads(saved.read_text()) if saved.is_file() else None
+        if runs[run] is None or (args.behaviour_snapshots and _shares_holdout(run)
+                                 and any(s.get("behaviour") is None for s in runs[run].values())):
+            runs[run] = score_run(run, TrajectoryDataset.load(folder), args.behaviour_snapshots)
             saved.write_text(json.dumps(runs[run], indent=1))
     report(runs)
     if args.plot:

@@ -41,9 +41,9 @@ from torchrl_pcm.world_model import PolicyConditionedWorldModel
 MEASURES = ("one-step MSE", "replay return error", "replay MSE")  # and each "k-step MSE"
 
 
-def behaviour_errors(model, holdout, snapshots: Path, gamma: float) -> torch.Tensor:
-    """:func:`behaviour_value_errors` on the held-out episodes of a SAC replay dataset, each
-    with the snapshot that collected it (sampling, as it did; the run's uniform episodes left out)."""
+def snapshot_policies(holdout, snapshots: Path) -> tuple[list[int], list]:
+    """The held-out episodes of a SAC replay dataset that a learning actor collected (the run's
+    uniform episodes left out), and each one's actor snapshot (``collect_sac_run(snapshot_dir=)``)."""
     info = holdout.info
     settings = info.extra["settings"]
     if settings["frames_per_batch"] != info.max_steps or holdout.data["next", "terminated"].any():
@@ -56,6 +56,13 @@ def behaviour_errors(model, holdout, snapshots: Path, gamma: float) -> torch.Ten
         policies.append(sac_actor(info.env_id, settings["hidden"]))
         batch = starts[i] // settings["frames_per_batch"]
         policies[-1].load_state_dict(torch.load(snapshots / f"batch_{batch:04d}.pt", weights_only=True))
+    return keep, policies
+
+
+def behaviour_errors(model, holdout, snapshots: Path, gamma: float) -> torch.Tensor:
+    """:func:`behaviour_value_errors` on the held-out episodes of a SAC replay dataset, each
+    with the snapshot that collected it (sampling, as it did)."""
+    keep, policies = snapshot_policies(holdout, snapshots)
     return behaviour_value_errors(model, holdout.episodes(keep), policies, gamma,
                                   exploration_type=ExplorationType.RANDOM)
 

@@ -457,7 +457,7 @@ def test_behaviour_value_errors_score_each_episodes_own_policy_against_its_real_
     from torchrl_pcm.evaluation import evaluate
     from torchrl_pcm.policies import RandomPolicy, ZeroPolicy
     from torchrl_pcm.training import build_model
-    from torchrl_pcm.training.validation import behaviour_value_errors
+    from torchrl_pcm.training.validation import behaviour_estimates, behaviour_value_errors
 
     policies = [RandomPolicy(3, -1.0, 1.0, seed=0), ZeroPolicy(3), RandomPolicy(3, 0.5, 1.0, seed=1)]
     data = TrajectoryDataset(collect("Hopper-v5", {f"r{s}": p for s, p in enumerate(policies)},
@@ -482,3 +482,7 @@ def test_behaviour_value_errors_score_each_episodes_own_policy_against_its_real_
     assert not torch.allclose(swapped, got)  # each episode is scored with its own policy
     with pytest.raises(ValueError, match="one policy per episode: 3 episodes, 2 policies"):
         behaviour_value_errors(model, episodes, policies[:2])
+    # the pairs it scores: the real returns by hand, and each policy's estimate with its interval
+    real_t, pairs = behaviour_estimates(model, episodes, policies, gamma=0.9, num_rollouts=2)
+    torch.testing.assert_close(real_t, torch.tensor(real, dtype=torch.float64))
+    assert [e.member_values for e in pairs] == values and all(e.total_low < e.value < e.total_high for e in pairs)

@@ -17,7 +17,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl_pcm.evaluation.returns import discounted_return
 from torchrl_pcm.keys import DEFAULT_GAMMA, MASK, MEMBER, VALID_NEXT
 
-__all__ = ["behaviour_value_errors", "replay_errors"]
+__all__ = ["behaviour_estimates", "behaviour_value_errors", "replay_errors"]
 
 
 @torch.no_grad()
@@ -123,8 +123,21 @@ def behaviour_value_errors(model, episodes: TensorDictBase, policies, gamma: flo
         >>> behaviour_value_errors(model, data.episodes(), policies).shape
         torch.Size([1])
     """
-    from torchrl_pcm.evaluation import evaluate
     from torchrl_pcm.metrics import absolute_error
+
+    real, est = behaviour_estimates(model, episodes, policies, gamma, num_rollouts, seed, exploration_type)
+    values = torch.tensor([e.member_values or [e.value] for e in est], dtype=torch.float64)  # [E, K]
+    return torch.tensor([absolute_error(real.tolist(), values[:, k].tolist()) for k in range(values.shape[1])],
+                        dtype=torch.float64)
+
+
+def behaviour_estimates(model, episodes: TensorDictBase, policies, gamma: float = DEFAULT_GAMMA,
+                        num_rollouts: int = 5, seed: int = 0, exploration_type=None):
+    """Each held-out episode's real discounted return (float64 ``[E]``) and its own behaviour
+    policy's :class:`~torchrl_pcm.evaluation.ValueEstimate` in the model (a list of ``E``; with its
+    model-error interval for an ensemble): the pairs :func:`behaviour_value_errors` scores, and
+    what an interval's coverage of unseen behaviour policies is read from. Arguments as there."""
+    from torchrl_pcm.evaluation import evaluate
 
     E = episodes.shape[0]
     if len(policies) != E:
@@ -135,6 +148,4 @@ def behaviour_value_errors(model, episodes: TensorDictBase, policies, gamma: flo
                    max_steps=int(mask.sum(-1).max()), gamma=gamma, seed=seed,
                    initial_observations=episodes.get("observation")[:, 0], exploration_type=exploration_type,
                    progress=False)
-    values = torch.tensor([e.member_values or [e.value] for e in est.values()], dtype=torch.float64)  # [E, K]
-    return torch.tensor([absolute_error(real.tolist(), values[:, k].tolist()) for k in range(values.shape[1])],
-                        dtype=torch.float64)
+    return real, list(est.values())
