@@ -1,8 +1,9 @@
-"""What the scripts that read finished benchmark runs share: the table cell, the ``--data`` rule and
-how a figure is saved."""
+"""What the scripts that read finished benchmark runs share: the table cell, their command line and
+``--data`` rule, and how a figure is saved."""
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +17,15 @@ def sd(xs) -> float:
 def cell(xs, fmt=".3f") -> str:
     """``mean ± sd`` over seeds."""
     return f"{np.mean(xs):{fmt}} ± {sd(xs):{fmt}}"
+
+
+def runs_parser(description: str, runs_help: str) -> argparse.ArgumentParser:
+    """The command line of a script over finished runs: the run folders and ``--data``."""
+    parser = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("runs", type=Path, nargs="+", help=runs_help)
+    parser.add_argument("--data", type=Path, nargs="+",
+                        help="each run's dataset folder, one for all or one per run (default: RUN/data)")
+    return parser
 
 
 def data_folders(parser, runs: list[Path], data: list[Path] | None) -> list[Path]:

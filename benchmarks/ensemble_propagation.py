@@ -17,14 +17,13 @@ seed's holdout replay picks. The true values only score; nothing is chosen on th
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from benchmarks._tables import cell, data_folders, save_figure
+from benchmarks._tables import cell, data_folders, runs_parser, save_figure
 from torchrl_pcm.benchmark import make_policies
 from torchrl_pcm.data import TrajectoryDataset
 from torchrl_pcm.data.replay_run import is_replay_spec
@@ -201,10 +200,7 @@ def plot(runs: dict[Path, dict], path: Path) -> None:
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("runs", type=Path, nargs="+", help="finished ensemble benchmark --out folders")
-    parser.add_argument("--data", type=Path, nargs="+",
-                        help="each run's dataset folder, one for all or one per run (default: RUN/data)")
+    parser = runs_parser(__doc__, "finished ensemble benchmark --out folders")
     parser.add_argument("--plot", type=Path, help="write the figure here")
     args = parser.parse_args()
     torch.set_num_threads(1)

@@ -24,7 +24,6 @@ back on the next call.
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
@@ -32,7 +31,7 @@ import numpy as np
 import torch
 from torchrl.envs.utils import ExplorationType
 
-from benchmarks._tables import cell, data_folders, save_figure
+from benchmarks._tables import cell, data_folders, runs_parser, save_figure
 from benchmarks.ensemble_propagation import _ope_kwargs, estimates_per_way
 from benchmarks.validation_measures import snapshot_policies
 from torchrl_pcm.benchmark import make_policies
@@ -156,10 +155,7 @@ def plot(runs: dict[Path, dict], path: Path) -> None:
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("runs", type=Path, nargs="+", help="finished single-model benchmark --out folders")
-    parser.add_argument("--data", type=Path, nargs="+",
-                        help="each run's dataset folder, one for all or one per run (default: RUN/data)")
+    parser = runs_parser(__doc__, "finished single-model benchmark --out folders")
     parser.add_argument("--plot", type=Path, help="write the figure here")
     parser.add_argument("--behaviour-snapshots", type=Path, default=None, metavar="DIR",
                         help="a SAC replay run's actor snapshots: adds the held-out behaviour episodes' coverage")

@@ -18,13 +18,12 @@ the run's progress) against the targets' true values.
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
 import torch
 
-from benchmarks._tables import cell, data_folders, save_figure
+from benchmarks._tables import cell, data_folders, runs_parser, save_figure
 from torchrl_pcm.benchmark import make_policies
 from torchrl_pcm.data import TrajectoryDataset, collect
 from torchrl_pcm.envs import PCMEnv
@@ -99,10 +98,7 @@ def plot_returns(found: list, path: Path) -> None:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("runs", type=Path, nargs="+", help="finished benchmark --out folders (with data/)")
-    parser.add_argument("--data", type=Path, nargs="+",
-                        help="each run's dataset folder, one for all or one per run (default: RUN/data)")
+    parser = runs_parser(__doc__, "finished benchmark --out folders (with data/)")
     parser.add_argument("--episodes", type=int, default=2, help="real episodes per target")
     parser.add_argument("--margins", type=float, nargs="*", default=[],
                         help="clamp margins to re-evaluate the run's saved models with (e.g. 0.1 0.5 2)")
