@@ -147,7 +147,7 @@ def test_tables_show_the_ensemble_columns_only_with_an_ensemble():
 
 
 def test_cli_select_rank_by(monkeypatch, tmp_path, capsys):
-    from torchrl_pcm.cli import build_parser, commands, main
+    from torchrl_pcm.cli import build_parser, main, ope_commands
     from torchrl_pcm.evaluation import ope
 
     parser = build_parser()
@@ -161,8 +161,8 @@ def test_cli_select_rank_by(monkeypatch, tmp_path, capsys):
 
     # the command itself, on precomputed estimates: no model file, no rollouts
     est = wide_and_narrow()
-    monkeypatch.setattr(commands, "_model_and_policies", lambda args: (None, "Hopper-v5", dict.fromkeys(est)))
-    monkeypatch.setattr(commands, "_ope_kwargs", lambda args, model, env_id: {})
+    monkeypatch.setattr(ope_commands, "_model_and_policies", lambda args: (None, "Hopper-v5", dict.fromkeys(est)))
+    monkeypatch.setattr(ope_commands, "_ope_kwargs", lambda args, model, env_id: {})
     monkeypatch.setattr(ope, "evaluate", lambda model, policies, **kwargs: est)
     out = tmp_path / "sel.json"
     assert main([*base, "--rank-by", "lcb", "--json", str(out), "--quiet"]) == 0

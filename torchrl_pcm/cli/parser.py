@@ -8,13 +8,12 @@ from torchrl_pcm.cli.commands import (
     cmd_benchmark,
     cmd_collect,
     cmd_collect_replay,
-    cmd_evaluate,
     cmd_mpc,
     cmd_quickstart,
-    cmd_select,
     cmd_train,
     cmd_true_value,
 )
+from torchrl_pcm.cli.ope_commands import cmd_evaluate, cmd_select
 from torchrl_pcm.keys import DEFAULT_GAMMA, OPE_MEMBER_SAMPLING
 from torchrl_pcm.policies.spec import POLICY_SPEC_HELP
 
