@@ -412,3 +412,7 @@ def test_models_that_cannot_share_an_ensemble_are_refused_by_name():
     b.env_id = "HalfCheetah-v5"
     with pytest.raises(ValueError, match="model 1 models 'HalfCheetah-v5'"):
         PolicyConditionedWorldModel.from_members([a, b])
+    hopper, a.env_id = ensemble(k=1), None  # the task is the first one recorded, by whichever model
+    hopper.env_id = "Hopper-v5"
+    with pytest.raises(ValueError, match="model 2 models 'HalfCheetah-v5', an earlier model 'Hopper-v5'"):
+        PolicyConditionedWorldModel.from_members([a, hopper, b])

@@ -106,9 +106,7 @@ def select_members(model, indices):
     out = type(model)(dataclasses.replace(model.config, ensemble_size=idx.numel()))
     out.load_state_dict({k: v.index_select(0, idx.to(v.device)) if k in members else v
                          for k, v in model.state_dict().items()})
-    out.env_id = model.env_id
-    out.initial_observations = model.initial_observations
-    return out.to(model.action_low.device).train(model.training)
+    return _like(out, model, model.env_id)
 
 
 def stack_members(cls, models):
@@ -119,6 +117,7 @@ def stack_members(cls, models):
         raise ValueError(f"from_members needs a non-empty list of {cls.__name__}, got "
                          f"{[type(m).__name__ for m in models]}")
     first = models[0]
+    task = next((m.env_id for m in models if m.env_id), None)
     shared = dataclasses.replace(first.config, ensemble_size=1)
     members = set(first.member_parameter_names())
     states = [m.state_dict() for m in models]
@@ -132,11 +131,15 @@ def stack_members(cls, models):
             if name not in members and not torch.allclose(value.cpu(), states[0][name].cpu(), rtol=1e-5, atol=1e-7):
                 raise ValueError(f"model {i}'s {name!r} differs from model 0's: they normalise with other "
                                  "statistics, so they were trained on other data; an ensemble has one normalisation")
-        if m.env_id and first.env_id and m.env_id != first.env_id:
-            raise ValueError(f"model {i} models {m.env_id!r}, model 0 models {first.env_id!r}")
+        if m.env_id and m.env_id != task:
+            raise ValueError(f"model {i} models {m.env_id!r}, an earlier model {task!r}")
     out = cls(dataclasses.replace(first.config, ensemble_size=sum(m.ensemble_size for m in models)))
     out.load_state_dict({name: torch.cat([s[name].cpu() for s in states]) if name in members else value
                          for name, value in states[0].items()})
-    out.env_id = next((m.env_id for m in models if m.env_id), None)
-    out.initial_observations = first.initial_observations
-    return out.to(first.action_low.device).train(first.training)
+    return _like(out, first, task)
+
+
+def _like(out, model, env_id):
+    """``out`` with ``model``'s episode starts, device and train/eval mode, modelling ``env_id``."""
+    out.env_id, out.initial_observations = env_id, model.initial_observations
+    return out.to(model.action_low.device).train(model.training)

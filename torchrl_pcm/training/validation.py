@@ -141,7 +141,7 @@ def behaviour_estimates(model, episodes: TensorDictBase, policies, gamma: float 
 
     E = episodes.shape[0]
     if len(policies) != E:
-        raise ValueError(f"behaviour_value_errors needs one policy per episode: {E} episodes, {len(policies)} policies")
+        raise ValueError(f"behaviour estimates need one policy per episode: {E} episodes, {len(policies)} policies")
     mask = episodes.get(MASK)
     real = discounted_return(episodes.get(("next", "reward")).squeeze(-1).double() * mask, gamma)[0]
     est = evaluate(model, {f"episode_{i}": p for i, p in enumerate(policies)}, num_rollouts=num_rollouts,
