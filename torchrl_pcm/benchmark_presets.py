@@ -82,6 +82,11 @@ PRESETS: dict[str, dict] = {
         env_id="HalfCheetah-v5", policy_dir="{zoo}/HalfCheetah-v5",
         behaviour=("replay:sac,steps=150000",), targets=_HALFCHEETAH_ZOO_TARGETS,
     ),
+    # the same recipe on a terminating task: the early, falling policies make many short episodes
+    "hopper-sac-replay": dict(
+        env_id="Hopper-v5", policy_dir="{zoo}/Hopper-v5",
+        behaviour=("replay:sac,steps=150000",), targets=_HOPPER_ZOO_TARGETS,
+    ),
 }
 
 
@@ -102,7 +107,8 @@ def preset(name: str, **overrides) -> BenchmarkConfig:
     every rollout of one ARS training run (behaviour spec ``replay:ars,...``, see
     :func:`~torchrl_pcm.data.replay_run.collect_training_run`). ``halfcheetah-sac-replay``: the
     same targets, with the replay buffer of a 150k-step SAC run (``replay:sac,...``, see
-    :func:`~torchrl_pcm.data.sac_run.collect_sac_run`).
+    :func:`~torchrl_pcm.data.sac_run.collect_sac_run`); ``hopper-sac-replay``: the same on
+    Hopper-v5, with the Hopper zoo targets.
 
     Examples:
         >>> preset("hopper-builtin").targets[0]

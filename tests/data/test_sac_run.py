@@ -134,3 +134,30 @@ def test_snapshots_are_the_actors_that_collected_each_batch(tmp_path):
                 rows = run[k * batch:(k + 1) * batch]
                 likelihood[k - 1, j] = actor.get_dist(rows.select("observation")).log_prob(rows["action"]).mean()
     assert likelihood.argmax(-1).tolist() == [1, 2, 3]
+
+
+def hopper_unhealthy(obs: torch.Tensor) -> torch.Tensor:
+    """Gymnasium's Hopper-v5 termination, by hand: height <= 0.7, |torso angle| >= 0.2 or a
+    position or (clipped) velocity coordinate outside (-100, 100)."""
+    return (obs[:, 0] <= 0.7) | (obs[:, 1].abs() >= 0.2) | (obs[:, 1:].abs() >= 100).any(-1)
+
+
+def test_a_terminating_task_s_run_splits_episodes_where_the_simulator_ended_them():
+    """Hopper-v5 (the ``hopper-sac-replay`` preset's task): falls end episodes inside collector
+    batches. Each episode ends at the first step whose next state is unhealthy by Gymnasium's own
+    rule, steps chain within episodes, and the next episode starts from a fresh reset."""
+    run = collect_sac_run("Hopper-v5", steps=300, random_steps=100, hidden=8, batch_size=16, frames_per_batch=100,
+                          progress=False)
+    ds = TrajectoryDataset(run)
+    assert ds.num_episodes > 3 and ds.info.policy_names == [f"sac_{k:04d}" for k in range(ds.num_episodes)]
+    assert (run["policy_id"] == run["episode"]).all()
+    terminated = run["next", "terminated"].squeeze(-1)
+    assert (terminated == hopper_unhealthy(run["next", "observation"])).all()
+    last = torch.ones_like(terminated)
+    last[:-1] = run["episode"][1:] != run["episode"][:-1]
+    assert (last == run["next", "done"].squeeze(-1)).all()  # an episode ends exactly where a step is done
+    chained = ~last[:-1]
+    assert torch.equal(run["next", "observation"][:-1][chained], run["observation"][1:][chained])
+    starts = run["observation"][1:][last[:-1]]  # Hopper resets near its standing pose, noise 0.005
+    assert (starts[:, 0] - 1.25).abs().max() < 0.01 and starts[:, 1:].abs().max() < 0.01
+    assert ds.info.extra["start_step"] == [0] + (last[:-1].nonzero().flatten() + 1).tolist()
