@@ -19,7 +19,7 @@ from torchrl_pcm.benchmark import (
     run_benchmark,
 )
 from torchrl_pcm.data import TrajectoryDataset
-from torchrl_pcm.evaluation import evaluate
+from torchrl_pcm.evaluation import StateSupport, evaluate
 from torchrl_pcm.training import TrainingConfig
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
@@ -234,6 +234,16 @@ def test_tiny_run_writes_table_json_and_plot(tmp_path):
                 assert detail["value"] == saved["estimates"][kind][seed][n] and len(detail["returns"]) == 2
     table = (out / "table.md").read_text()
     assert "| PCM |" in table and names[0] in table and "mean ± std over seeds" in table
+    # every estimate says how far its imagined states are from the data, beside the data's own
+    data = TrajectoryDataset.load(out / "data")
+    support = StateSupport.from_dataset(data)
+    assert saved["dataset"]["heldout_support_distance"] == pytest.approx(support.heldout_distance())
+    model = PolicyConditionedWorldModel.load(out / "seed1" / "pam.pt")
+    again = evaluate(model, make_policies(c.targets, c.env_id), num_rollouts=2, max_steps=c.eval_steps, seed=1,
+                     initial_observations=data, env_id=c.env_id, progress=False, support=support)
+    for n in names:
+        assert saved["estimate_details"]["PAM"]["1"][n]["support_distance"] == pytest.approx(again[n].support_distance)
+    assert "| policy | PCM support | PAM support |" in table
     # a second run with the same data settings reuses the dataset and the true values
     again = run_benchmark(dataclasses.replace(c, seeds=(0,), methods=("PAM",), training_logs=True))
     assert again["true_values"] == saved["true_values"]

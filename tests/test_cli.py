@@ -189,6 +189,29 @@ def test_evaluate_writes_the_documented_json_fields(model_file, tmp_path):
         assert len(entry["returns"]) == 3 and max(entry["lengths"]) <= 20
 
 
+def test_evaluate_support_reports_how_far_the_imagined_states_are_from_the_data(dataset_dir, model_file, tmp_path,
+                                                                                 capsys):
+    from torchrl_pcm.data import TrajectoryDataset
+    from torchrl_pcm.evaluation import StateSupport, evaluate
+    from torchrl_pcm.policies import make_policy
+    from torchrl_pcm.world_model import PolicyConditionedWorldModel
+
+    out = tmp_path / "ope.json"
+    flags = ["--policy", "zero", "--num-rollouts", "3", "--max-steps", "20", "--quiet"]
+    assert main(["evaluate", "--model", str(model_file), "--data", str(dataset_dir), "--support", "--json", str(out),
+                 *flags]) == 0
+    printed = capsys.readouterr().out
+    assert "| support |" in printed and "held-out episodes lie" in printed
+    data = TrajectoryDataset.load(dataset_dir)
+    support = StateSupport.from_dataset(data)
+    direct = evaluate(PolicyConditionedWorldModel.load(model_file), dict([make_policy("zero", "Hopper-v5")]),
+                      num_rollouts=3, max_steps=20, initial_observations=data, progress=False, support=support)
+    assert json.loads(out.read_text())["zero"]["support_distance"] == pytest.approx(direct["zero"].support_distance)
+    assert f"lie {support.heldout_distance():.2f} from the rest" in printed
+    assert main(["evaluate", "--model", str(model_file), "--support", *flags]) == 2
+    assert "--support measures against the training data: pass --data DIR" in capsys.readouterr().err
+
+
 def test_select_ranks_and_reports_metrics_with_true_values(model_file, tmp_path, capsys):
     truth = tmp_path / "truth.json"
     truth.write_text(json.dumps({"a": {"value": 1.0}, "b": {"value": 5.0}, "c": 3.0}))

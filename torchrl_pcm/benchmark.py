@@ -45,6 +45,7 @@ from torchrl_pcm.data import TrajectoryDataset
 from torchrl_pcm.data.replay_run import is_replay_spec
 from torchrl_pcm.evaluation.results import ValueEstimate
 from torchrl_pcm.evaluation.returns import behaviour_values as behaviour_values
+from torchrl_pcm.evaluation.support import StateSupport
 from torchrl_pcm.metrics import calibration, summarize
 from torchrl_pcm.reporting import write_json
 
@@ -65,13 +66,13 @@ def _train(c: BenchmarkConfig, dataset: TrajectoryDataset, kind: str, seed: int,
     return model, trainer
 
 
-def _estimate(c: BenchmarkConfig, model, targets: dict, seed: int, dataset) -> dict[str, ValueEstimate]:
-    """The one OPE call of the runner."""
+def _estimate(c: BenchmarkConfig, model, targets: dict, seed: int, dataset, support) -> dict[str, ValueEstimate]:
+    """The one OPE call of the runner (each estimate with its imagined states' distance to the data)."""
     from torchrl_pcm.evaluation import evaluate
 
     return evaluate(model, targets, num_rollouts=c.num_rollouts, max_steps=c.eval_steps, gamma=c.gamma,
                     seed=seed, initial_observations=dataset, env_id=c.env_id, progress=c.progress,
-                    confidence=c.confidence, member_sampling=c.member_sampling)
+                    confidence=c.confidence, member_sampling=c.member_sampling, support=support)
 
 
 def _fqe(c: BenchmarkConfig, dataset, targets: dict, behaviour: dict, seed: int) -> tuple[dict, dict]:
@@ -152,6 +153,7 @@ def run_benchmark(c: BenchmarkConfig, log: Callable[[str], None] | None = None) 
     timings["collect"] = time.perf_counter() - t
     log(f"dataset: {dataset.num_episodes} episodes, {len(dataset)} transitions")
     names = list(targets)
+    support = StateSupport.from_dataset(dataset)
 
     estimates: dict[str, dict[int, dict[str, ValueEstimate]]] = {m: {} for m in c.methods}
     train_info: dict[str, dict[int, dict]] = {m: {} for m in c.methods}
@@ -165,7 +167,7 @@ def run_benchmark(c: BenchmarkConfig, log: Callable[[str], None] | None = None) 
             # so equal-CPU comparisons read train_cpu_s
             t_train, cpu_train = time.perf_counter() - t, time.process_time() - cpu
             t = time.perf_counter()
-            estimates[kind][seed] = _estimate(c, model, targets, seed, dataset)
+            estimates[kind][seed] = _estimate(c, model, targets, seed, dataset, support)
             t_eval = time.perf_counter() - t
             train_info[kind][seed] = {"updates": trainer.updates, "holdout_mse": trainer.best_score,
                                       "train_s": t_train, "train_cpu_s": cpu_train,
@@ -217,7 +219,9 @@ def run_benchmark(c: BenchmarkConfig, log: Callable[[str], None] | None = None) 
                     "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
                     "python": sys.version.split()[0], "torch": torch.__version__},
         "dataset": {"episodes": dataset.num_episodes, "transitions": len(dataset),
-                    "behaviour_values_in_data": behaviour_values(dataset, c.gamma)},
+                    "behaviour_values_in_data": behaviour_values(dataset, c.gamma),
+                    # the yardstick of the estimates' support_distance
+                    "heldout_support_distance": support.heldout_distance() if dataset.num_episodes > 1 else None},
         "true_values": {n: truth[n].to_dict() for n in names},
         "true_value_spread": spread,
         "estimates": {k: {s: {n: e.value for n, e in est.items()} for s, est in by_seed.items()}

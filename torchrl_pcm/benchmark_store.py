@@ -87,13 +87,14 @@ def estimate_from_dict(d: dict) -> ValueEstimate:
 
     Files written before ensembles lack the ensemble fields (their defaults apply). Those fields
     are ``null`` for a single model, so there ``null`` stays ``None``; once ``member_values`` is
-    present a ``null`` in them is a non-finite number again.
+    present a ``null`` in them is a non-finite number again. A ``null`` ``support_distance`` is
+    one not measured.
     """
     def number(v):
         return math.nan if v is None else v
 
     ensemble = ("member_values", "disagreement", "epistemic_low", "epistemic_high", "total_low", "total_high")
     single = d.get("member_values") is None
-    return ValueEstimate(**{k: None if v is None and single and k in ensemble
+    return ValueEstimate(**{k: None if v is None and (single and k in ensemble or k == "support_distance")
                             else [number(x) for x in v] if isinstance(v, list) else number(v)
                             for k, v in d.items() if k != "mean_length"})

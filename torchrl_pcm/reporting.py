@@ -85,7 +85,8 @@ def value_table(results: Mapping[str, ValueEstimate]) -> str:
     """A markdown table of value estimates (value, stderr, interval, undiscounted, length).
 
     When any estimate comes from an ensemble, the epistemic (model error) and total intervals
-    follow the rollout interval (``-`` for single-model rows).
+    follow the rollout interval (``-`` for single-model rows); when any has a
+    ``support_distance``, a last column gives it.
 
     Examples:
         >>> est = ValueEstimate.from_returns("pi", [1.0, 3.0], [2.0, 4.0], [10, 10], gamma=0.99)
@@ -98,14 +99,17 @@ def value_table(results: Mapping[str, ValueEstimate]) -> str:
     """
     level = confidence_label(results.values()) if results else "95%"
     ensemble = any(r.member_values is not None for r in results.values())
+    support = any(r.support_distance is not None for r in results.values())
     extra = f" {level} epistemic | {level} total |" if ensemble else ""
-    lines = [f"| policy | value | stderr | {level} interval |{extra} undiscounted | mean length |",
-             "|---|---|---|---|" + ("---|---|" if ensemble else "") + "---|---|"]
+    lines = [f"| policy | value | stderr | {level} interval |{extra} undiscounted | mean length |"
+             + (" support |" if support else ""),
+             "|---|---|---|---|" + ("---|---|" if ensemble else "") + "---|---|" + ("---|" if support else "")]
     for name, r in results.items():
         cells = f" {interval(r.epistemic_low, r.epistemic_high)} | {interval(r.total_low, r.total_high)} |" \
             if ensemble else ""
+        far = (" - |" if r.support_distance is None else f" {r.support_distance:.2f} |") if support else ""
         lines.append(f"| {name} | {r.value:.2f} | {r.stderr:.2f} | {interval(r.ci_low, r.ci_high)} |{cells} "
-                     f"{r.undiscounted:.2f} | {r.mean_length:.1f} |")
+                     f"{r.undiscounted:.2f} | {r.mean_length:.1f} |{far}")
     return "\n".join(lines)
 
 
@@ -150,7 +154,7 @@ def benchmark_table(results: Mapping) -> str:
         for m in methods:
             s = next(iter(results["metrics"][m].values()))
             lines.append(f"| {m} | " + " | ".join(f"{s[k]:.3f} ± {s[k + '_std']:.3f}" for k in metrics) + " |")
-        return "\n".join(lines + _length_table(truth, details))
+        return "\n".join(lines + _length_table(truth, details) + _support_table(results))
     lines += ["| policy | true value | " + " | ".join(f"{m} (mean ± std over seeds)" for m in methods) + " |",
               "|---|---|" + "---|" * len(methods)]
     for n in names:
@@ -174,7 +178,26 @@ def benchmark_table(results: Mapping) -> str:
             lines.append(f"| {m} | {cal['coverage']:.2f} ({', '.join(f'{x:.2f}' for x in cal['coverage_per_seed'])}) "
                          f"| {cal['width']:.2f} | {cal['member_absolute_error']:.3f} | "
                          f"{cal['member_error_correlation']:.2f} |")
-    return "\n".join(lines + _length_table(truth, details))
+    return "\n".join(lines + _length_table(truth, details) + _support_table(results))
+
+
+def _support_table(results: Mapping) -> list[str]:
+    """Each rollout method's imagined states' median distance to the data per target (mean over
+    seeds), beside the data's own held-out episodes', as lines; none for runs without them."""
+    details, names = results["estimate_details"], list(results["true_values"])
+    measured = [m for m, by_seed in details.items()
+                if all(by_name[n].get("support_distance") is not None for by_name in by_seed.values() for n in names)]
+    yardstick = results.get("dataset", {}).get("heldout_support_distance")
+    if not measured or yardstick is None:
+        return []
+    lines = ["", f"Imagined states' median distance to the nearest data state, in the data's standard deviations "
+                 f"(the data's own held-out episodes: {yardstick:.2f}; far beyond it the model extrapolates):",
+             "", "| policy | " + " | ".join(f"{m} support" for m in measured) + " |", "|---|" + "---|" * len(measured)]
+    for n in names:
+        cells = [f"{np.mean([by_name[n]['support_distance'] for by_name in details[m].values()]):.2f}"
+                 for m in measured]
+        lines.append(f"| {n} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def _length_table(truth: Mapping, details: Mapping) -> list[str]:

@@ -24,16 +24,16 @@ def _model_and_env(args):
 
 
 def _model_and_policies(args):
+    """The model, its task and the policies (``None`` with ``--ray``: the workers build them)."""
     model, env_id = _model_and_env(args)
-    return model, env_id, _policies(args.policy, env_id, args.policy_factory)
+    return model, env_id, None if args.ray else _policies(args.policy, env_id, args.policy_factory)
 
 
-def _evaluate_on_ray(args, model, env_id) -> dict:
+def _evaluate_on_ray(args, model, env_id, kwargs) -> dict:
     """``--ray``: the workers build the policies from the specs; the caller never loads them."""
     from torchrl_pcm.distributed import evaluate_distributed
 
-    kwargs = _ope_kwargs(args, model, env_id)
-    del kwargs["env_id"]
+    kwargs = {k: v for k, v in kwargs.items() if k != "env_id"}
     return evaluate_distributed(model, args.policy, env_id=env_id, workers=args.workers or 2,
                                 address=args.ray, policy_factory=args.policy_factory, **kwargs)
 
@@ -41,10 +41,15 @@ def _evaluate_on_ray(args, model, env_id) -> dict:
 def _ope_kwargs(args, model, env_id) -> dict:
     kwargs = dict(num_rollouts=args.num_rollouts, max_steps=args.max_steps, gamma=args.gamma, seed=args.seed,
                   progress=not args.quiet, env_id=env_id, sample=args.sample, member_sampling=args.member_sampling)
+    if getattr(args, "support", False) and not args.data:
+        raise ValueError("--support measures against the training data: pass --data DIR")
     if args.data:
         from torchrl_pcm.data import TrajectoryDataset
+        from torchrl_pcm.evaluation import StateSupport
 
         kwargs["initial_observations"] = TrajectoryDataset.load(args.data)
+        if getattr(args, "support", False):
+            kwargs["support"] = StateSupport.from_dataset(kwargs["initial_observations"])
     elif args.real_starts:
         from torchrl_pcm.envs import observations_from_env
         from torchrl_pcm.envs.factory import make_env
@@ -58,12 +63,14 @@ def _ope_kwargs(args, model, env_id) -> dict:
 def cmd_evaluate(args) -> None:
     from torchrl_pcm.evaluation import evaluate
 
-    if args.ray:
-        results = _evaluate_on_ray(args, *_model_and_env(args))
-    else:
-        model, env_id, policies = _model_and_policies(args)
-        results = evaluate(model, policies, **_ope_kwargs(args, model, env_id))
+    model, env_id, policies = _model_and_policies(args)
+    kwargs = _ope_kwargs(args, model, env_id)
+    results = _evaluate_on_ray(args, model, env_id, kwargs) if args.ray else evaluate(model, policies, **kwargs)
     _print_values(results)
+    if "support" in kwargs:
+        print(f"support: median distance of the imagined states to the nearest state of {args.data}, in its "
+              f"standard deviations; its own held-out episodes lie {kwargs['support'].heldout_distance():.2f} "
+              "from the rest")
     _write_json(args.json, {name: r.to_dict() for name, r in results.items()})
 
 
@@ -78,12 +85,12 @@ def cmd_select(args) -> None:
     from torchrl_pcm.evaluation import select
 
     true_values = _read_true_values(args.true_values) if args.true_values else None
+    model, env_id, policies = _model_and_policies(args)
     if args.ray:  # the policies' names are known once the workers have built them
-        estimates = _evaluate_on_ray(args, *_model_and_env(args))
+        estimates = _evaluate_on_ray(args, model, env_id, _ope_kwargs(args, model, env_id))
         _check_true_values(args, true_values, estimates)
         result = select(estimates, true_values=true_values, rank_by=args.rank_by)
     else:
-        model, env_id, policies = _model_and_policies(args)
         _check_true_values(args, true_values, policies)
         result = select(model, policies, true_values=true_values, rank_by=args.rank_by,
                         **_ope_kwargs(args, model, env_id))

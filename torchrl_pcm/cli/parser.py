@@ -328,6 +328,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("evaluate", cmd_evaluate, "Off-policy evaluation: each policy's value inside the model.")
     add_ope(p)
+    p.add_argument("--support", action="store_true",
+                   help="also each policy's imagined states' median distance to the nearest state of --data "
+                        "(the training data), beside the data's own held-out episodes' (far beyond it: the "
+                        "model extrapolates)")
     p = add("select", cmd_select, "Offline policy selection: rank policies by model value, pick the best.")
     add_ope(p)
     p.add_argument("--true-values", default=None,

@@ -4,10 +4,12 @@ from torchrl_pcm.evaluation.ope import evaluate, rollout_returns, starting_obser
 from torchrl_pcm.evaluation.results import ValueEstimate
 from torchrl_pcm.evaluation.returns import behaviour_values, discounted_return
 from torchrl_pcm.evaluation.selection import SelectionResult, select
+from torchrl_pcm.evaluation.support import StateSupport
 from torchrl_pcm.evaluation.true_value import true_value
 
 __all__ = [
     "SelectionResult",
+    "StateSupport",
     "ValueEstimate",
     "behaviour_values",
     "discounted_return",

@@ -20,6 +20,7 @@ from torchrl_pcm.envs.pcm_env import PCMEnv
 from torchrl_pcm.envs.starts import as_initial_observations
 from torchrl_pcm.evaluation.results import ValueEstimate
 from torchrl_pcm.evaluation.returns import discounted_return
+from torchrl_pcm.evaluation.support import StateSupport
 from torchrl_pcm.keys import DEFAULT_GAMMA, MEMBER, NONFINITE, OPE_MEMBER_SAMPLING
 from torchrl_pcm.policies.perturbations import reset_policy_rng
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
@@ -129,6 +130,7 @@ def evaluate(
     member_sampling: str = OPE_MEMBER_SAMPLING,
     member_intervals: bool = True,
     horizon: int | None = None,
+    support: StateSupport | None = None,
 ) -> dict[str, ValueEstimate]:
     """Estimate each policy's value by imagined rollouts in a world model.
 
@@ -182,6 +184,9 @@ def evaluate(
             (:meth:`ValueEstimate.with_member_spread`); the estimate stays the chosen way's.
             ``False`` skips that rollout (no member values). Not for a ``TransformedEnv``.
         horizon: deprecated name of ``max_steps``.
+        support: a :class:`~torchrl_pcm.evaluation.support.StateSupport` of the training data:
+            each estimate's ``support_distance`` is then the median distance of the policy's
+            imagined states (up to each rollout's first done) to the nearest data state.
 
     Returns:
         ``{name: ValueEstimate}`` in the order of ``policies`` (value, stderr, bootstrap CI,
@@ -250,6 +255,7 @@ def evaluate(
     # a TransformedEnv runs TorchRL's own rollout (its transforms apply), one policy at a time
     chunks = _chunks(names, rows, max_batch_size, batch_policies and not transformed)
     returns: dict[str, tuple] = {}
+    distances: dict[str, float] = {}
     bar = tqdm(total=len(chunks) * max_steps, disable=not progress, desc="evaluate", unit="step")
     explore = (set_exploration_type(exploration_type) if exploration_type is not None
                else contextlib.nullcontext())
@@ -292,6 +298,10 @@ def evaluate(
                 for i, name in enumerate(chunk):
                     s = slice(i * rows, (i + 1) * rows)
                     returns[name] = (disc[s], undisc[s], lengths[s], bad[s])
+                    if support is not None:
+                        steps = torch.arange(traj.shape[-1], device=lengths.device)
+                        states = traj.get(("next", "observation"))[s][steps < lengths[s, None]]
+                        distances[name] = support.median_distance(states, seed=seed)
     finally:
         bar.close()
     out = {}
@@ -300,7 +310,7 @@ def evaluate(
         out[name] = ValueEstimate.from_returns(
             name, disc.cpu().tolist(), undisc.cpu().tolist(), lengths.cpu().tolist(), gamma,
             num_nonfinite=int(bad.sum()), seed=seed, confidence=confidence,
-            members=members.cpu().tolist() if K > 1 else None,
+            members=members.cpu().tolist() if K > 1 else None, support_distance=distances.get(name),
         )
     if member_intervals and base.step_module.every_member and not transformed:
         # rollouts that mix the members cannot say how far the members disagree: each member

@@ -43,6 +43,9 @@ class ValueEstimate:
             interval the rollout interval lacks.
         total_low, total_high: ``value ± t * sqrt(sd**2 * (1 + 1/K) + stderr**2)``: model error
             plus rollout spread.
+        support_distance: with ``evaluate(..., support=...)``, the median distance of the
+            imagined states to the nearest training state, in the data's standard deviations
+            (:class:`~torchrl_pcm.evaluation.support.StateSupport`); ``None`` otherwise.
 
     Examples:
         >>> est = ValueEstimate.from_returns("pi", [1.0, 2.0, 3.0], [1.0, 2.0, 3.0], [5, 5, 5], gamma=0.99)
@@ -77,6 +80,7 @@ class ValueEstimate:
     epistemic_high: float | None = None
     total_low: float | None = None
     total_high: float | None = None
+    support_distance: float | None = None
 
     @property
     def mean_length(self) -> float:
@@ -95,6 +99,7 @@ class ValueEstimate:
         n_resamples: int = 2000,
         seed: int = 0,
         members: Sequence[int] | None = None,
+        support_distance: float | None = None,
     ) -> ValueEstimate:
         """Summarise per-rollout returns: mean, standard error and a bootstrap interval.
 
@@ -124,6 +129,7 @@ class ValueEstimate:
             undiscounted_returns=[float(x) for x in undiscounted_returns],
             lengths=[int(x) for x in lengths], gamma=float(gamma),
             num_nonfinite=int(num_nonfinite), confidence=float(confidence), **ensemble,
+            support_distance=support_distance,
         )
 
     def interval(self) -> tuple[float, float]:
