@@ -102,9 +102,10 @@ def main() -> None:
     for run, folder in zip(args.runs, data_folders(parser, args.runs, args.data)):
         errors = target_errors(run, args.errors)
         results, yardsticks, rows = measure(run, folder, args.episodes, args.holdout, args.imagined)
-        if errors:
-            scale = next(iter(yardsticks.values()))
-            points[run.name] = [(rows[n]["real"] / scale, abs(errors[n])) for n in rows if n in errors]
+        if errors:  # one series per dataset: runs on the same data share their errors
+            scale, c = next(iter(yardsticks.values())), results["config"]
+            points[f"{c['env_id']}, {', '.join(c['behaviour'])}"] = [
+                (rows[n]["real"] / scale, abs(errors[n])) for n in rows if n in errors]
         print(f"\n{run.name}: median distance to the nearest data state, in the data's standard deviations; "
               + "; ".join(f"{label} held out: {d:.2f}" for label, d in yardsticks.items()) + "\n")
         keys = list(next(iter(rows.values())))
@@ -130,8 +131,9 @@ def plot(points: dict[str, list[tuple[float, float]]], path: Path, holdout: int)
     for i, (label, xy) in enumerate(points.items()):
         ax.plot(*zip(*xy), "o", color=f"C{i}", label=label)
     ax.axvline(1.0, color="0.5", lw=1, ls="--")
-    ax.set(xlabel=f"target's real states: median distance to the data / that of {holdout} held-out data episodes",
-           ylabel="|OPE error| (over the range of true values)", xlim=(0, None), ylim=(0, None))
+    ax.set(xlabel=f"target's real states' distance to the data / {holdout} held-out data episodes'",
+           ylabel="|OPE error| / range of true values", xlim=(0, None), ylim=(0, None),
+           title="each target: its error against how far it leaves the data")
     ax.legend(fontsize=8)
     save_figure(fig, path)
 

@@ -56,7 +56,7 @@ class StateSupport:
         std = states.std(0) if states.shape[0] > 1 else torch.zeros(states.shape[-1])
         self.scale = torch.where(std > 1e-6, std, torch.ones_like(std))
         self._states, self._episodes = states, episodes
-        self.reference = self._subset(states, max_reference, seed) / self.scale
+        self.reference = states[self._subset(torch.arange(states.shape[0]), max_reference, seed)] / self.scale
         self.max_reference, self.seed = max_reference, seed
 
     @classmethod
@@ -115,6 +115,7 @@ class StateSupport:
             if not bool(torch.isin(held, ids).all()) or bool(torch.isin(ids, held).all()):
                 raise ValueError(f"episodes to hold out must be some, not all, of the data's {len(ids)} episodes")
         inside = torch.isin(self._episodes, held)
-        rest = self._subset(self._states[~inside], self.max_reference, self.seed) / self.scale
-        query = self._subset(self._states[inside], 4096, seed)
-        return float(self._distances(query, rest).median())
+        # subsets of row indices first: a memory-mapped dataset is read only where needed
+        rest = self._states[self._subset(torch.nonzero(~inside).squeeze(-1), self.max_reference, self.seed)]
+        query = self._states[self._subset(torch.nonzero(inside).squeeze(-1), 4096, seed)]
+        return float(self._distances(query, rest / self.scale).median())
