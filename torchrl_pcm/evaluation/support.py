@@ -66,10 +66,11 @@ class StateSupport:
         return cls(dataset.data["observation"], dataset.data["episode"], **kwargs)
 
     @staticmethod
-    def _subset(states: torch.Tensor, size: int, seed: int) -> torch.Tensor:
-        if states.shape[0] <= size:
-            return states
-        return states[torch.randperm(states.shape[0], generator=torch.Generator().manual_seed(seed))[:size]]
+    def _subset(rows: torch.Tensor, size: int, seed: int) -> torch.Tensor:
+        """At most ``size`` of ``rows``, a seeded random choice (all of them, in order, if fewer)."""
+        if rows.shape[0] <= size:
+            return rows
+        return rows[torch.randperm(rows.shape[0], generator=torch.Generator().manual_seed(seed))[:size]]
 
     def distances(self, states: torch.Tensor) -> torch.Tensor:
         """Distance from each state ``[..., obs_dim]`` to its nearest data state, in the data's
