@@ -33,6 +33,7 @@ from benchmarks._tables import data_folders, runs_parser, save_figure
 from torchrl_pcm.benchmark import make_policies
 from torchrl_pcm.data import TrajectoryDataset, collect
 from torchrl_pcm.evaluation import StateSupport, evaluate
+from torchrl_pcm.metrics import normalised_errors
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
 
@@ -76,14 +77,14 @@ def target_errors(run: Path, runs: list[Path]) -> dict[str, float]:
         results = json.loads((other / "results.json").read_text())
         if any(results["config"][k] != data[k] for k in DATA_KEYS):
             continue
-        truth = {n: v["value"] for n, v in results["true_values"].items()}
-        span = max(truth.values()) - min(truth.values())
+        names = list(results["true_values"])
+        truth = [results["true_values"][n]["value"] for n in names]
         for method, by_seed in results["estimates"].items():
             if method == "FQE":
                 continue
             for values in by_seed.values():
-                for name, value in values.items():
-                    errors.setdefault(name, []).append((value - truth[name]) / span)
+                for name, error in zip(names, normalised_errors(truth, [values[n] for n in names])):
+                    errors.setdefault(name, []).append(float(error))
     return {name: float(np.mean(e)) for name, e in errors.items()}
 
 

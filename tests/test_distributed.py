@@ -112,6 +112,20 @@ def test_two_workers_give_the_single_process_values(ray, model_file):
     assert len({tuple(e.lengths) for e in est.values()}) > 3  # rows did finish unevenly
 
 
+def test_support_distances_on_ray_are_evaluate_s(ray, model_file):
+    from torchrl_pcm.distributed import evaluate_distributed
+    from torchrl_pcm.evaluation import StateSupport
+
+    g = torch.Generator().manual_seed(1)
+    states = torch.randn(200, OBS, generator=g) * 0.05 + torch.tensor([1.25] + [0.0] * (OBS - 1))
+    support = StateSupport(states, episodes=torch.arange(200) // 20)
+    est = evaluate_distributed(model_file, SPECS[:4], workers=2, shard_size=2, progress=False, support=support, **OPE)
+    same_batches = local(drifting_model(), SPECS[:4], max_batch_size=2 * OPE["num_rollouts"], support=support)
+    distances = {n: e.support_distance for n, e in est.items()}
+    assert distances == {n: e.support_distance for n, e in same_batches.items()}
+    assert all(d is not None and d > 0 for d in distances.values())
+
+
 def test_sampled_predictions_match_evaluate_with_the_same_batches(ray, model_file):
     from torchrl_pcm.distributed import evaluate_distributed
 

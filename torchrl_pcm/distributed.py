@@ -285,6 +285,7 @@ def evaluate_distributed(
         actor_class = ray.remote(_ShardWorker).options(max_restarts=0, **options)
         checkpoint = ray.put(model.checkpoint_dict())  # once, whatever the number of workers
         starts_ref = ray.put(starts)
+        kwargs_ref = ray.put(kwargs)  # once too: a support= holds the data's states
 
         def new_actor():
             actor = actor_class.remote(checkpoint, threads, device)
@@ -295,7 +296,7 @@ def evaluate_distributed(
         while queue or running:
             while idle and queue:
                 actor, i = idle.pop(), queue.popleft()
-                ref = actor.evaluate.remote(shards[i], env_id, policy_factory, starts_ref, kwargs)
+                ref = actor.evaluate.remote(shards[i], env_id, policy_factory, starts_ref, kwargs_ref)
                 running[ref] = (actor, i)
             (ref,), _ = ray.wait(list(running), num_returns=1)
             actor, i = running.pop(ref)

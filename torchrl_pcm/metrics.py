@@ -4,7 +4,7 @@ Given true values ``V`` and estimates ``W`` of the same policies (same order):
 
 - :func:`absolute_error`: normalise both with the *true* range,
   ``v = (V - min V) / (max V - min V)``, ``w = (W - min V) / (max V - min V)``, and return
-  ``mean |w - v|``.
+  ``mean |w - v|``; :func:`normalised_errors` gives each policy's signed ``w - v``.
 - :func:`rank_correlation`: Spearman correlation of ``(V, W)`` (:func:`scipy.stats.spearmanr`,
   average ranks for ties). :func:`pearson_correlation` is offered separately and never under
   the rank-correlation name.
@@ -44,6 +44,7 @@ __all__ = [
     "absolute_error",
     "bootstrap_metric",
     "calibration",
+    "normalised_errors",
     "pearson_correlation",
     "rank_correlation",
     "regret_at_k",
@@ -113,8 +114,26 @@ def _normalise(v: np.ndarray, w: np.ndarray, value_range=None) -> tuple[np.ndarr
     return (v - low) / span, (w - low) / span
 
 
+def normalised_errors(true_values: ArrayLike, estimates: ArrayLike, value_range=None) -> np.ndarray:
+    """Each policy's signed error ``w - v`` in units of the true range (over: positive).
+
+    Args:
+        true_values: true value of each policy, shape ``[n]``, ``n >= 2``, not all equal.
+        estimates: estimated value of each policy, shape ``[n]``.
+        value_range: ``(min V, max V)`` to normalise with instead of these values' own range.
+
+    Examples:
+        >>> normalised_errors([0.0, 10.0, 20.0], [5.0, 10.0, 15.0]).tolist()
+        [0.25, 0.0, -0.25]
+    """
+    v, w = _validate(true_values, estimates)
+    vn, wn = _normalise(v, w, value_range)
+    return wn - vn
+
+
 def absolute_error(true_values: ArrayLike, estimates: ArrayLike, value_range=None) -> float:
-    """Normalised absolute error: ``mean |w - v|`` after scaling both by the true range.
+    """Normalised absolute error: ``mean |w - v|`` after scaling both by the true range
+    (the mean of :func:`normalised_errors`' magnitudes).
 
     Args:
         true_values: true value of each policy, shape ``[n]``, ``n >= 2``, not all equal.
@@ -129,9 +148,7 @@ def absolute_error(true_values: ArrayLike, estimates: ArrayLike, value_range=Non
         >>> absolute_error([0.0, 10.0, 20.0], [5.0, 10.0, 15.0])  # (5 + 0 + 5) / 20 / 3
         0.16666666666666666
     """
-    v, w = _validate(true_values, estimates)
-    vn, wn = _normalise(v, w, value_range)
-    return float(np.mean(np.abs(wn - vn)))
+    return float(np.mean(np.abs(normalised_errors(true_values, estimates, value_range))))
 
 
 def _correlation(true_values, estimates, fn, label: str) -> float:

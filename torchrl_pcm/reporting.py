@@ -181,22 +181,26 @@ def benchmark_table(results: Mapping) -> str:
     return "\n".join(lines + _length_table(truth, details) + _support_table(results))
 
 
+def _per_target_means(details: Mapping, names: list, key: str, present) -> dict[str, dict[str, float]]:
+    """``{method: {target: mean over seeds of key}}``, methods whose every value passes ``present``."""
+    return {m: {n: float(np.mean([by_name[n][key] for by_name in by_seed.values()])) for n in names}
+            for m, by_seed in details.items()
+            if all(present(by_name[n].get(key)) for by_name in by_seed.values() for n in names)}
+
+
 def _support_table(results: Mapping) -> list[str]:
     """Each rollout method's imagined states' median distance to the data per target (mean over
     seeds), beside the data's own held-out episodes', as lines; none for runs without them."""
-    details, names = results["estimate_details"], list(results["true_values"])
-    measured = [m for m, by_seed in details.items()
-                if all(by_name[n].get("support_distance") is not None for by_name in by_seed.values() for n in names)]
+    names = list(results["true_values"])
+    means = _per_target_means(results["estimate_details"], names, "support_distance", lambda d: d is not None)
     yardstick = results.get("dataset", {}).get("heldout_support_distance")
-    if not measured or yardstick is None:
+    if not means or yardstick is None:
         return []
     lines = ["", f"Imagined states' median distance to the nearest data state, in the data's standard deviations "
                  f"(the data's own held-out episodes: {yardstick:.2f}; far beyond it the model extrapolates):",
-             "", "| policy | " + " | ".join(f"{m} support" for m in measured) + " |", "|---|" + "---|" * len(measured)]
+             "", "| policy | " + " | ".join(f"{m} support" for m in means) + " |", "|---|" + "---|" * len(means)]
     for n in names:
-        cells = [f"{np.mean([by_name[n]['support_distance'] for by_name in details[m].values()]):.2f}"
-                 for m in measured]
-        lines.append(f"| {n} | " + " | ".join(cells) + " |")
+        lines.append(f"| {n} | " + " | ".join(f"{means[m][n]:.2f}" for m in means) + " |")
     return lines
 
 
@@ -207,17 +211,13 @@ def _length_table(truth: Mapping, details: Mapping) -> list[str]:
     reaching the termination rule (terminating tasks such as Hopper).
     """
     names = list(truth)
-    if any("mean_length" not in truth[n] for n in names):
+    means = _per_target_means(details, names, "mean_length", lambda length: (length or 0) > 0)
+    if not means or any("mean_length" not in truth[n] for n in names):
         return []
-    rollout = [m for m, by_seed in details.items()
-               if all(by_name[n].get("mean_length", 0) > 0 for by_name in by_seed.values() for n in names)]
-    if not rollout:
-        return []
-    lines = ["", "| policy | real episode length | " + " | ".join(f"{m} imagined length" for m in rollout) + " |",
-             "|---|---|" + "---|" * len(rollout)]
+    lines = ["", "| policy | real episode length | " + " | ".join(f"{m} imagined length" for m in means) + " |",
+             "|---|---|" + "---|" * len(means)]
     for n in names:
-        cells = [f"{np.mean([by_name[n]['mean_length'] for by_name in details[m].values()]):.0f}" for m in rollout]
-        lines.append(f"| {n} | {truth[n]['mean_length']:.0f} | " + " | ".join(cells) + " |")
+        lines.append(f"| {n} | {truth[n]['mean_length']:.0f} | " + " | ".join(f"{means[m][n]:.0f}" for m in means) + " |")
     return lines
 
 

@@ -14,6 +14,7 @@ from torchrl_pcm.metrics import (
     DegenerateMetricError,
     absolute_error,
     bootstrap_metric,
+    normalised_errors,
     pearson_correlation,
     rank_correlation,
     regret_at_k,
@@ -49,6 +50,17 @@ def test_absolute_error_random_matches_numpy():
         v, w = rng.normal(size=n) * 100, rng.normal(size=n) * 100
         expected = np.mean(np.abs(w - v)) / (v.max() - v.min())
         assert absolute_error(v, w) == pytest.approx(expected, rel=1e-12)
+
+
+def test_normalised_errors_are_signed_and_in_units_of_the_true_range():
+    # V = [100, 110, 140]: range 40; W = [90, 130, 140] -> (W - V) / 40 = [-.25, .5, 0]
+    errors = normalised_errors([100.0, 110.0, 140.0], [90.0, 130.0, 140.0])
+    np.testing.assert_allclose(errors, [-0.25, 0.5, 0.0])
+    # a given range replaces the values' own: (W - V) / 20
+    np.testing.assert_allclose(normalised_errors([100.0, 110.0, 140.0], [90.0, 130.0, 140.0], (100.0, 120.0)),
+                               [-0.5, 1.0, 0.0])
+    with pytest.raises(DegenerateMetricError):
+        normalised_errors([1.0, 1.0], [0.0, 2.0])
 
 
 # ---------------------------------------------------------------- correlations

@@ -38,6 +38,7 @@ def test_heldout_distance_is_the_distance_of_held_out_episodes_to_the_rest():
     assert support.scale.tolist() == [1.0, 1.0]
     assert [support.heldout_distance(episodes=1, seed=s) for s in range(4)] == [1.0] * 4
     assert support.distances(torch.tensor([[0.5, 5.0]])).item() == pytest.approx(0.5)
+    assert support.distances(torch.zeros(2, 0, 2)).shape == (2, 0)  # no states: no distances
 
 
 def test_bad_input_is_named():

@@ -83,8 +83,9 @@ class StateSupport:
             raise ValueError(f"states have {states.shape[-1]} dimensions, the data's {reference.shape[-1]}")
         flat = states.reshape(-1, states.shape[-1]) / self.scale
         rows = max(1, _CHUNK_ELEMENTS // reference.shape[0])
-        out = [torch.cdist(part, reference).min(-1).values for part in flat.split(rows)] if len(flat) else []
-        return (torch.cat(out) if out else flat.new_zeros(0)).reshape(states.shape[:-1])
+        # an empty query splits into one empty part, so no case of its own
+        out = torch.cat([torch.cdist(part, reference).min(-1).values for part in flat.split(rows)])
+        return out.reshape(states.shape[:-1])
 
     def median_distance(self, states: torch.Tensor, max_states: int = 1024, seed: int = 0) -> float:
         """The median of :meth:`distances` over the states (a seeded random ``max_states`` of them)."""
