@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import statistics
 
 import pytest
 
@@ -238,12 +239,16 @@ def test_tiny_run_writes_table_json_and_plot(tmp_path):
     data = TrajectoryDataset.load(out / "data")
     support = StateSupport.from_dataset(data)
     assert saved["dataset"]["heldout_support_distance"] == pytest.approx(support.heldout_distance())
+    by_policy = support.heldout_policy_distances()  # and each behaviour policy's, by its name
+    assert saved["dataset"]["heldout_policy_support_distances"] == pytest.approx(
+        {data.policy_names[p]: d for p, d in by_policy.items()})
     model = PolicyConditionedWorldModel.load(out / "seed1" / "pam.pt")
     again = evaluate(model, make_policies(c.targets, c.env_id), num_rollouts=2, max_steps=c.eval_steps, seed=1,
                      initial_observations=data, env_id=c.env_id, progress=False, support=support)
     for n in names:
         assert saved["estimate_details"]["PAM"]["1"][n]["support_distance"] == pytest.approx(again[n].support_distance)
     assert "| policy | PCM support | PAM support |" in table
+    assert f"a held-out behaviour policy's: {statistics.median(by_policy.values()):.2f}" in table
     # a second run with the same data settings reuses the dataset and the true values
     again = run_benchmark(dataclasses.replace(c, seeds=(0,), methods=("PAM",), training_logs=True))
     assert again["true_values"] == saved["true_values"]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import statistics
 
 import pytest
 import torch
@@ -208,6 +209,9 @@ def test_evaluate_support_reports_how_far_the_imagined_states_are_from_the_data(
                       num_rollouts=3, max_steps=20, initial_observations=data, progress=False, support=support)
     assert json.loads(out.read_text())["zero"]["support_distance"] == pytest.approx(direct["zero"].support_distance)
     assert f"lie {support.heldout_distance():.2f} from the rest" in printed
+    by_policy = support.heldout_policy_distances()
+    assert len(by_policy) == support.policy_count > 1
+    assert f"policies' states (median) {statistics.median(by_policy.values()):.2f} from the other" in printed
     assert main(["evaluate", "--model", str(model_file), "--support", *flags]) == 2
     assert "--support measures against the training data: pass --data DIR" in capsys.readouterr().err
 

@@ -66,6 +66,14 @@ def _train(c: BenchmarkConfig, dataset: TrajectoryDataset, kind: str, seed: int,
     return model, trainer
 
 
+def _policy_yardsticks(support: StateSupport, dataset) -> dict[str, float] | None:
+    """Each of (up to 8) behaviour policies' states' distance to the others', by name (None for one policy)."""
+    if support.policy_count < 2:
+        return None
+    names = dataset.policy_names
+    return {names[p] if p < len(names) else str(p): d for p, d in support.heldout_policy_distances().items()}
+
+
 def _estimate(c: BenchmarkConfig, model, targets: dict, seed: int, dataset, support) -> dict[str, ValueEstimate]:
     """The one OPE call of the runner (each estimate with its imagined states' distance to the data)."""
     from torchrl_pcm.evaluation import evaluate
@@ -220,8 +228,9 @@ def run_benchmark(c: BenchmarkConfig, log: Callable[[str], None] | None = None) 
                     "python": sys.version.split()[0], "torch": torch.__version__},
         "dataset": {"episodes": dataset.num_episodes, "transitions": len(dataset),
                     "behaviour_values_in_data": behaviour_values(dataset, c.gamma),
-                    # the yardstick of the estimates' support_distance
-                    "heldout_support_distance": support.heldout_distance() if dataset.num_episodes > 1 else None},
+                    # the yardsticks of the estimates' support_distance
+                    "heldout_support_distance": support.heldout_distance() if dataset.num_episodes > 1 else None,
+                    "heldout_policy_support_distances": _policy_yardsticks(support, dataset)},
         "true_values": {n: truth[n].to_dict() for n in names},
         "true_value_spread": spread,
         "estimates": {k: {s: {n: e.value for n, e in est.items()} for s, est in by_seed.items()}

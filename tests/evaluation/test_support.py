@@ -83,3 +83,26 @@ def test_heldout_episodes_can_be_named():
     for bad in ([0, 1, 2], [5]):
         with pytest.raises(ValueError, match="some, not all"):
             support.heldout_distance(bad)
+
+
+def test_each_behaviour_policy_s_distance_to_the_others_is_scipy_s():
+    g = torch.Generator().manual_seed(2)
+    # three policies in three places; policy 2 far from the other two
+    centres = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 6.0, 0.0]])
+    policies = torch.arange(3).repeat_interleave(301)  # odd counts: torch's median is numpy's
+    states = centres[policies] + 0.3 * torch.randn(903, 3, generator=g)
+    support = StateSupport(states, episodes=torch.arange(903) // 43, policies=policies)
+    scale = states.std(0).numpy()
+    got = support.heldout_policy_distances()
+    assert list(got) == [0, 1, 2]
+    for p in range(3):
+        held, rest = states[policies == p].numpy() / scale, states[policies != p].numpy() / scale
+        assert got[p] == pytest.approx(float(np.median(cKDTree(rest).query(held)[0])), rel=1e-4)
+    assert got[2] > 3 * max(got[0], got[1])  # the far policy is far; the near two are near each other
+    # a new episode of a known policy lies nearer than a held-out policy: the episodes' yardstick is smaller
+    assert support.heldout_distance(5) < min(got.values())
+    assert len(support.heldout_policy_distances(policies=2)) == 2  # a seeded choice of 2 of them
+    with pytest.raises(ValueError, match="needs the policy of each state"):
+        StateSupport(states).heldout_policy_distances()
+    with pytest.raises(ValueError, match="at least 2 of them"):
+        StateSupport(states, policies=torch.zeros(903)).heldout_policy_distances()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import statistics
+
 from torchrl_pcm.cli.commands import _policies, _print_values, _read_true_values, _write_json
 
 
@@ -68,9 +70,13 @@ def cmd_evaluate(args) -> None:
     results = _evaluate_on_ray(args, model, env_id, kwargs) if args.ray else evaluate(model, policies, **kwargs)
     _print_values(results)
     if "support" in kwargs:
+        support = kwargs["support"]
+        by_policy = support.heldout_policy_distances() if support.policy_count > 1 else {}
+        policies = (f", each of {len(by_policy)} behaviour policies' states (median) "
+                    f"{statistics.median(by_policy.values()):.2f} from the other policies'" if by_policy else "")
         print(f"support: median distance of the imagined states to the nearest state of {args.data}, in its "
-              f"standard deviations; its own held-out episodes lie {kwargs['support'].heldout_distance():.2f} "
-              "from the rest")
+              f"standard deviations; its own held-out episodes lie {support.heldout_distance():.2f} "
+              f"from the rest{policies}")
     _write_json(args.json, {name: r.to_dict() for name, r in results.items()})
 
 

@@ -5,8 +5,10 @@ visits. Where those lie far from every state of the training data the model extr
 neither a rollout interval nor an ensemble's spread says so when the members extrapolate alike.
 :class:`StateSupport` measures the distance from states (real, or imagined in a model) to the
 nearest state of the data, in units of the data's per-dimension standard deviation, and
-:meth:`StateSupport.heldout_distance` gives the yardstick: how far the data's own episodes lie
-from the rest of the data. :func:`~torchrl_pcm.evaluate` with ``support=`` reports, per policy,
+:meth:`StateSupport.heldout_distance` gives a yardstick: how far the data's own episodes lie
+from the rest of the data; :meth:`StateSupport.heldout_policy_distances` the one for OPE: how far
+each behaviour policy's states lie from the other policies' (a new policy is not a new episode of
+a known one). :func:`~torchrl_pcm.evaluate` with ``support=`` reports, per policy,
 the median distance of its imagined states (``ValueEstimate.support_distance``).
 """
 
@@ -28,6 +30,7 @@ class StateSupport:
         states: the data's states, ``[..., obs_dim]`` (e.g. ``dataset.data["observation"]``).
         episodes: optional episode index per state (same leading shape), for
             :meth:`heldout_distance`.
+        policies: optional behaviour-policy index per state, for :meth:`heldout_policy_distances`.
         max_reference: at most this many states are kept as the reference (a seeded random
             subset; the scale is always the whole data's).
         seed: seeds that subset.
@@ -41,29 +44,41 @@ class StateSupport:
     """
 
     def __init__(self, states: torch.Tensor, episodes: torch.Tensor | None = None, *,
-                 max_reference: int = 200_000, seed: int = 0):
+                 policies: torch.Tensor | None = None, max_reference: int = 200_000, seed: int = 0):
         states = torch.as_tensor(states).detach().float().cpu()
         if states.ndim < 2 or states.shape[0] == 0:
             raise ValueError(f"states must be a non-empty [N, obs_dim] tensor, got shape {list(states.shape)}")
         states = states.reshape(-1, states.shape[-1])
         if not bool(torch.isfinite(states).all()):
             raise ValueError("states hold non-finite values (NaN/inf)")
-        if episodes is not None:
-            episodes = torch.as_tensor(episodes).reshape(-1).cpu()
-            if episodes.numel() != states.shape[0]:
-                raise ValueError(f"episodes must give one index per state ({states.shape[0]}), got {episodes.numel()}")
+        episodes, policies = (self._per_state(ids, label, states.shape[0])
+                              for ids, label in ((episodes, "episodes"), (policies, "policies")))
         # a constant dimension carries no distance: a unit floor keeps it from dividing by zero
         std = states.std(0) if states.shape[0] > 1 else torch.zeros(states.shape[-1])
         self.scale = torch.where(std > 1e-6, std, torch.ones_like(std))
-        self._states, self._episodes = states, episodes
+        self._states, self._episodes, self._policies = states, episodes, policies
         self.reference = states[self._subset(torch.arange(states.shape[0]), max_reference, seed)] / self.scale
         self.max_reference, self.seed = max_reference, seed
 
     @classmethod
     def from_dataset(cls, dataset, **kwargs) -> StateSupport:
         """The support of a :class:`~torchrl_pcm.data.TrajectoryDataset`'s observations, with its
-        episode index (so :meth:`heldout_distance` works)."""
-        return cls(dataset.data["observation"], dataset.data["episode"], **kwargs)
+        episode and policy indices (so both yardsticks work)."""
+        return cls(dataset.data["observation"], dataset.data["episode"], policies=dataset.data["policy_id"], **kwargs)
+
+    @property
+    def policy_count(self) -> int:
+        """How many behaviour policies the states come from (0: not given)."""
+        return 0 if self._policies is None else int(self._policies.unique().numel())
+
+    @staticmethod
+    def _per_state(ids, label: str, count: int) -> torch.Tensor | None:
+        if ids is None:
+            return None
+        ids = torch.as_tensor(ids).reshape(-1).cpu()
+        if ids.numel() != count:
+            raise ValueError(f"{label} must give one index per state ({count}), got {ids.numel()}")
+        return ids
 
     @staticmethod
     def _subset(rows: torch.Tensor, size: int, seed: int) -> torch.Tensor:
@@ -95,9 +110,8 @@ class StateSupport:
         return float(self.distances(self._subset(flat, max_states, seed)).median())
 
     def heldout_distance(self, episodes: int | Sequence[int] = 15, seed: int = 0) -> float:
-        """The yardstick: the median distance of some episodes' states to the rest of the data
-        (the reference without them). States of policies like the data's lie about this far; a
-        policy's imagined states several times further are extrapolated.
+        """A yardstick: the median distance of some episodes' states to the rest of the data (the
+        reference without them). New episodes of the data's own policies lie about this far.
 
         Args:
             episodes: how many episodes to hold out, chosen at random (at most all but one), or
@@ -106,17 +120,38 @@ class StateSupport:
         """
         if self._episodes is None:
             raise ValueError("heldout_distance needs the episode of each state (StateSupport(states, episodes))")
-        ids = self._episodes.unique()
+        return self._heldout(self._episodes, episodes, "episodes", seed)
+
+    def heldout_policy_distances(self, policies: int = 8, seed: int = 0) -> dict[int, float]:
+        """The yardstick for a policy the data has not seen: ``{policy index: distance}``, the
+        median distance of each behaviour policy's states to the other policies' states, for
+        ``policies`` of them chosen at random (all, if fewer), one held out at a time. A target
+        policy no further than these is as near the data as its own policies are to each other.
+
+        Examples:
+            >>> support = StateSupport(torch.tensor([[0.0], [0.1], [1.0], [1.1]]),
+            ...                        policies=torch.tensor([0, 0, 1, 1]))
+            >>> {p: round(d, 2) for p, d in support.heldout_policy_distances().items()}  # 0.9 / std 0.58
+            {0: 1.55, 1: 1.55}
+        """
+        if self._policies is None:
+            raise ValueError("heldout_policy_distances needs the policy of each state "
+                             "(StateSupport(states, policies=...))")
+        chosen = self._subset(self._policies.unique(), policies, seed)
+        return {int(p): self._heldout(self._policies, [int(p)], "policies", seed) for p in chosen.sort().values}
+
+    def _heldout(self, groups: torch.Tensor, held: int | Sequence[int], label: str, seed: int) -> float:
+        """The median distance of the ``held`` groups' states (a count at random, or ids) to the rest's."""
+        ids = groups.unique()
         if len(ids) < 2:
-            raise ValueError(f"heldout_distance needs at least 2 episodes, the data has {len(ids)}")
-        if isinstance(episodes, int):
-            order = torch.randperm(len(ids), generator=torch.Generator().manual_seed(seed))
-            held = ids[order[:min(episodes, len(ids) - 1)]]
+            raise ValueError(f"holding out {label} needs at least 2 of them, the data has {len(ids)}")
+        if isinstance(held, int):
+            held = ids[torch.randperm(len(ids), generator=torch.Generator().manual_seed(seed))[:min(held, len(ids) - 1)]]
         else:
-            held = torch.as_tensor(list(episodes), dtype=ids.dtype)
+            held = torch.as_tensor(list(held), dtype=ids.dtype)
             if not bool(torch.isin(held, ids).all()) or bool(torch.isin(ids, held).all()):
-                raise ValueError(f"episodes to hold out must be some, not all, of the data's {len(ids)} episodes")
-        inside = torch.isin(self._episodes, held)
+                raise ValueError(f"{label} to hold out must be some, not all, of the data's {len(ids)} {label}")
+        inside = torch.isin(groups, held)
         # subsets of row indices first: a memory-mapped dataset is read only where needed
         rest = self._states[self._subset(torch.nonzero(~inside).squeeze(-1), self.max_reference, self.seed)]
         query = self._states[self._subset(torch.nonzero(inside).squeeze(-1), 4096, seed)]
