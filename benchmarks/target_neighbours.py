@@ -7,7 +7,8 @@ For each finished ``torchrl-pcm benchmark`` run, with :class:`~torchrl_pcm.evalu
 over steps):
 
 - the yardsticks: the data's own episodes held out from the rest, ``--holdout`` of them at random
-  and the data's last ``--holdout`` (for a training run's data: its newest policies);
+  and the data's last ``--holdout`` (for a training run's data: its newest policies), and each
+  behaviour policy (up to 8) held out from the others (the median; each is printed);
 - *real*: a few real episodes of every target (seeds apart from the truth's);
 - *imagined* (``--imagined``): the target's rollouts in each of the run's seed-0 models, as
   ``evaluate(..., support=...)`` (and ``torchrl-pcm evaluate --support``) report them: a measure
@@ -46,6 +47,11 @@ def measure(run: Path, data_dir: Path, episodes: int, holdout: int, imagined: bo
     last = data.data["episode"].unique()[-holdout:].tolist()
     yardsticks = {f"{holdout} random episodes": support.heldout_distance(holdout),
                   f"the last {holdout} episodes": support.heldout_distance(last)}
+    if support.policy_count > 1:  # the yardstick for an unseen policy: a behaviour policy against the others
+        by_policy = support.heldout_policy_distances()
+        yardsticks[f"each of {len(by_policy)} behaviour policies (median)"] = float(np.median(list(by_policy.values())))
+        print(f"{run.name}: each behaviour policy's states' distance to the others': "
+              + ", ".join(f"{data.policy_names[p]} {d:.2f}" for p, d in by_policy.items()))
     names = list(results["true_values"])
     policies = make_policies(names, c["env_id"], c["policy_dir"])
     rows = {}

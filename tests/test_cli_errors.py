@@ -139,6 +139,15 @@ def test_out_that_is_a_directory_is_refused_before_training(dataset_dir, tmp_pat
     assert str(out) in line and "directory" in line
 
 
+@pytest.mark.parametrize("command", ["train", "benchmark"])
+def test_a_holdout_fraction_outside_0_1_is_named(command, dataset_dir, tmp_path, capsys):
+    args = (["train", "--data", str(dataset_dir), "--out", str(tmp_path / "m.pt"), *TINY_TRAIN] if command == "train"
+            else ["benchmark", "--preset", "hopper-builtin", "--out", str(tmp_path / "b")])
+    assert main([*args, "--holdout-fraction", "1.5"]) == 2
+    assert "holdout_fraction must be in (0, 1), got 1.5" in one_error_line(capsys)
+    assert not (tmp_path / "m.pt").exists() and not (tmp_path / "b").exists()
+
+
 def test_json_that_is_a_directory_is_refused_before_the_work(tmp_path, capsys, monkeypatch):
     tv = importlib.import_module("torchrl_pcm.evaluation.true_value")  # the package re-exports the function
 

@@ -58,7 +58,7 @@ class BenchmarkConfig:
         confidence: level of the reported intervals (coverage is measured at this level).
         selection_metric: the holdout score that picks each model's kept weights (see
             :class:`~torchrl_pcm.training.TrainingConfig`).
-        holdout_split, batch_composition, lr_schedule, rollout_steps, rollout_stride, rollout_encoder, action_stride, encoder_warmup, input_noise: as in
+        holdout_split, holdout_fraction, batch_composition, lr_schedule, rollout_steps, rollout_stride, rollout_encoder, action_stride, encoder_warmup, input_noise: as in
             :class:`~torchrl_pcm.training.TrainingConfig`.
         num_rollouts, eval_max_steps, gamma: OPE settings (``evaluate(num_rollouts=,
             max_steps=eval_max_steps)``); ``eval_max_steps=None`` uses ``max_steps``. The true
@@ -107,6 +107,7 @@ class BenchmarkConfig:
     confidence: float = 0.9
     selection_metric: str = "dynamics_mse"
     holdout_split: str = TrainingConfig.holdout_split
+    holdout_fraction: float = TrainingConfig.holdout_fraction
     batch_composition: str = TrainingConfig.batch_composition
     lr_schedule: str = TrainingConfig.lr_schedule
     rollout_steps: int = TrainingConfig.rollout_steps
@@ -161,6 +162,7 @@ class BenchmarkConfig:
         ``"PAM"``, which has no action term) trained with ``seed``."""
         return TrainingConfig(
             bootstrap=self.bootstrap, selection_metric=self.selection_metric, holdout_split=self.holdout_split,
+            holdout_fraction=self.holdout_fraction,
             batch_composition=self.batch_composition, lr_schedule=self.lr_schedule,
             rollout_steps=self.rollout_steps, rollout_stride=self.rollout_stride, rollout_encoder=self.rollout_encoder,
             action_stride=self.action_stride, encoder_warmup=self.encoder_warmup, input_noise=self.input_noise,

@@ -91,6 +91,8 @@ def _add_batch_args(p) -> None:
                    help="the holdout episodes that score the model: random episodes, every episode of random "
                         "behaviour policies (policies the model does not train on, as in OPE) or the data's last "
                         f"episodes (a training run's latest policies) (default {TrainingConfig.holdout_split})")
+    p.add_argument("--holdout-fraction", type=float, default=None,
+                   help=f"the share of episodes held out, in (0, 1) (default {TrainingConfig.holdout_fraction})")
     p.add_argument("--batch-episodes", type=int, default=None,
                    help=f"episode streams per batch (default {TrainingConfig.batch_episodes})")
     p.add_argument("--chunk-len", type=int, default=None,
