@@ -23,6 +23,7 @@ from torchrl_pcm.data import DatasetInfo, TrajectoryDataset
 from torchrl_pcm.data.memmap import MemmapTrajectoryDataset
 from torchrl_pcm.data.writer import DatasetWriter
 from torchrl_pcm.training import TrainingConfig, WorldModelTrainer, build_model, data_fingerprint
+from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
 REPO = Path(__file__).resolve().parents[1]
 #: weights of a 2-process shard run against one process, after 16 updates: float rounding of the
@@ -88,6 +89,9 @@ def test_block_by_block_passes_agree_with_the_whole(dataset, saved, tmp_path, mo
         torch.testing.assert_close(torch.as_tensor(getattr(mm.stats, name)), torch.as_tensor(value), rtol=1e-6, atol=1e-7)
     assert data_fingerprint(mm) == data_fingerprint(dataset)
     assert digest(mm.save(tmp_path / "copy")) == digest(saved)  # streamed save: the same files
+    # within from_members' tolerance: a seed trained on the memory-mapped copy joins one trained in RAM
+    joined = PolicyConditionedWorldModel.from_members([build_model(dataset, **SMALL), build_model(mm, **SMALL)])
+    assert joined.ensemble_size == 2
 
 
 def test_writer_appends_what_save_writes(dataset, saved, tmp_path):
