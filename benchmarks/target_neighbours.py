@@ -17,7 +17,8 @@ over steps):
 ``--errors RUN ...`` adds each target's OPE error (estimate minus truth, over the range of true
 values, mean over the seeds and methods of those of the runs made on the same data) and scipy's
 Spearman correlation of each distance with its absolute value over the targets; ``--plot PATH``
-draws the absolute error against the real states' distance over the yardstick. The true values
+draws the absolute error against the real states' distance over the yardstick (``--scale
+policies``: over the behaviour policies' median). The true values
 only describe here; nothing is chosen on them.
 """
 
@@ -103,6 +104,8 @@ def main() -> None:
     parser.add_argument("--errors", type=Path, nargs="*", default=[],
                         help="finished runs on the same data and targets whose per-target errors to correlate")
     parser.add_argument("--plot", type=Path, help="write |OPE error| against the real states' distance here")
+    parser.add_argument("--scale", choices=("episodes", "policies"), default="episodes",
+                        help="the plot's unit: the random held-out episodes' distance, or the behaviour policies' median")
     args = parser.parse_args()
     torch.set_num_threads(1)
     points = {}
@@ -110,8 +113,10 @@ def main() -> None:
         errors = target_errors(run, args.errors)
         results, yardsticks, rows = measure(run, folder, args.episodes, args.holdout, args.imagined)
         if errors:  # one series per dataset: runs on the same data share their errors
-            scale, c = next(iter(yardsticks.values())), results["config"]
-            points[f"{c['env_id']}, {', '.join(c['behaviour'])}"] = [
+            scale = list(yardsticks.values())[-1 if args.scale == "policies" else 0]
+            c = results["config"]
+            behaviour = ", ".join(c["behaviour"])  # a long list is named by the run's folder instead
+            points[f"{c['env_id']}, {behaviour if len(behaviour) < 40 else run.name}"] = [
                 (rows[n]["real"] / scale, abs(errors[n])) for n in rows if n in errors]
         print(f"\n{run.name}: median distance to the nearest data state, in the data's standard deviations; "
               + "; ".join(f"{label} held out: {d:.2f}" for label, d in yardsticks.items()) + "\n")
@@ -128,17 +133,18 @@ def main() -> None:
             print(f"\nSpearman with |OPE error| over {len(targets)} targets: " + ", ".join(
                 f"{k} {spearmanr([rows[n][k] for n in targets], size).statistic:+.2f}" for k in keys))
     if args.plot and points:
-        plot(points, args.plot, args.holdout)
+        plot(points, args.plot, f"{args.holdout} held-out data episodes'" if args.scale == "episodes"
+             else "a held-out behaviour policy's (median)")
 
 
-def plot(points: dict[str, list[tuple[float, float]]], path: Path, holdout: int) -> None:
+def plot(points: dict[str, list[tuple[float, float]]], path: Path, unit: str) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
     for i, (label, xy) in enumerate(points.items()):
         ax.plot(*zip(*xy), "o", color=f"C{i}", label=label)
     ax.axvline(1.0, color="0.5", lw=1, ls="--")
-    ax.set(xlabel=f"target's real states' distance to the data / {holdout} held-out data episodes'",
+    ax.set(xlabel=f"target's real states' distance to the data / {unit}",
            ylabel="|OPE error| / range of true values", xlim=(0, None), ylim=(0, None),
            title="each target: its error against how far it leaves the data")
     ax.legend(fontsize=8)
