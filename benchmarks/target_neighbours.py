@@ -113,6 +113,8 @@ def main() -> None:
         errors = target_errors(run, args.errors)
         results, yardsticks, rows = measure(run, folder, args.episodes, args.holdout, args.imagined)
         if errors:  # one series per dataset: runs on the same data share their errors
+            if args.scale == "policies" and len(yardsticks) < 3:
+                parser.error(f"--scale policies: {run.name}'s data has one behaviour policy")
             scale = list(yardsticks.values())[-1 if args.scale == "policies" else 0]
             c = results["config"]
             behaviour = ", ".join(c["behaviour"])  # a long list is named by the run's folder instead
