@@ -115,12 +115,8 @@ def _normalise(v: np.ndarray, w: np.ndarray, value_range=None) -> tuple[np.ndarr
 
 
 def normalised_errors(true_values: ArrayLike, estimates: ArrayLike, value_range=None) -> np.ndarray:
-    """Each policy's signed error ``w - v`` in units of the true range (over: positive).
-
-    Args:
-        true_values: true value of each policy, shape ``[n]``, ``n >= 2``, not all equal.
-        estimates: estimated value of each policy, shape ``[n]``.
-        value_range: ``(min V, max V)`` to normalise with instead of these values' own range.
+    """Each policy's signed error ``w - v`` in units of the true range (overestimates positive);
+    arguments as :func:`absolute_error`'s.
 
     Examples:
         >>> normalised_errors([0.0, 10.0, 20.0], [5.0, 10.0, 15.0]).tolist()
@@ -132,8 +128,7 @@ def normalised_errors(true_values: ArrayLike, estimates: ArrayLike, value_range=
 
 
 def absolute_error(true_values: ArrayLike, estimates: ArrayLike, value_range=None) -> float:
-    """Normalised absolute error: ``mean |w - v|`` after scaling both by the true range
-    (the mean of :func:`normalised_errors`' magnitudes).
+    """Normalised absolute error: ``mean |w - v|`` of :func:`normalised_errors` (true-range units).
 
     Args:
         true_values: true value of each policy, shape ``[n]``, ``n >= 2``, not all equal.

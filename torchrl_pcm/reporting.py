@@ -193,17 +193,15 @@ def _support_table(results: Mapping) -> list[str]:
     seeds), beside the data's own held-out episodes', as lines; none for runs without them."""
     names = list(results["true_values"])
     means = _per_target_means(results["estimate_details"], names, "support_distance", lambda d: d is not None)
-    dataset = results.get("dataset", {})
-    yardstick, by_policy = dataset.get("heldout_support_distance"), dataset.get("heldout_policy_support_distances")
+    yardstick, by_policy = (results.get("dataset", {}).get(k) for k in ("heldout_support_distance",
+                                                                       "heldout_policy_support_distances"))
     if not means or yardstick is None:
         return []
     policies = f"; a held-out behaviour policy's: {np.median(list(by_policy.values())):.2f}" if by_policy else ""
     lines = ["", f"Imagined states' median distance to the nearest data state, in the data's standard deviations "
                  f"(the data's own held-out episodes: {yardstick:.2f}{policies}; far beyond it the model extrapolates):",
              "", "| policy | " + " | ".join(f"{m} support" for m in means) + " |", "|---|" + "---|" * len(means)]
-    for n in names:
-        lines.append(f"| {n} | " + " | ".join(f"{means[m][n]:.2f}" for m in means) + " |")
-    return lines
+    return lines + [f"| {n} | " + " | ".join(f"{means[m][n]:.2f}" for m in means) + " |" for n in names]
 
 
 def _length_table(truth: Mapping, details: Mapping) -> list[str]:
