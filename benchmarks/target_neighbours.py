@@ -34,7 +34,7 @@ from scipy.stats import spearmanr
 from benchmarks._tables import data_folders, runs_parser, save_figure
 from torchrl_pcm.benchmark import make_policies
 from torchrl_pcm.data import TrajectoryDataset, collect
-from torchrl_pcm.evaluation import StateSupport, evaluate
+from torchrl_pcm.evaluation import StateSupport, evaluate, policy_yardstick
 from torchrl_pcm.metrics import normalised_errors
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
@@ -50,7 +50,7 @@ def measure(run: Path, data_dir: Path, episodes: int, holdout: int, imagined: bo
                   f"the last {holdout} episodes": support.heldout_distance(last)}
     if support.policy_count > 1:  # the yardstick for an unseen policy: a behaviour policy against the others
         by_policy = support.heldout_policy_distances()
-        yardsticks[f"each of {len(by_policy)} behaviour policies (median)"] = float(np.median(list(by_policy.values())))
+        yardsticks[f"each of {len(by_policy)} behaviour policies (median)"] = policy_yardstick(by_policy)
         print(f"{run.name}: each behaviour policy's states' distance to the others': "
               + ", ".join(f"{data.policy_names[p]} {d:.2f}" for p, d in by_policy.items()))
     names = list(results["true_values"])

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from torchrl_pcm.evaluation.results import ValueEstimate
+from torchrl_pcm.evaluation.support import policy_yardstick
 
 
 def json_safe(obj):
@@ -197,7 +198,7 @@ def _support_table(results: Mapping) -> list[str]:
                                                                        "heldout_policy_support_distances"))
     if not means or yardstick is None:
         return []
-    policies = f"; a held-out behaviour policy's: {np.median(list(by_policy.values())):.2f}" if by_policy else ""
+    policies = f"; a held-out behaviour policy's: {policy_yardstick(by_policy):.2f}" if by_policy else ""
     lines = ["", f"Imagined states' median distance to the nearest data state, in the data's standard deviations "
                  f"(the data's own held-out episodes: {yardstick:.2f}{policies}; far beyond it the model extrapolates):",
              "", "| policy | " + " | ".join(f"{m} support" for m in means) + " |", "|---|" + "---|" * len(means)]

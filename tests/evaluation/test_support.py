@@ -8,7 +8,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from tests.evaluation.test_ope import OBS, constant_policy, known_model, starts
-from torchrl_pcm.evaluation import StateSupport, evaluate
+from torchrl_pcm.evaluation import StateSupport, evaluate, policy_yardstick
 from torchrl_pcm.evaluation import support as support_module
 
 
@@ -106,3 +106,10 @@ def test_each_behaviour_policy_s_distance_to_the_others_is_scipy_s():
         StateSupport(states).heldout_policy_distances()
     with pytest.raises(ValueError, match="at least 2 of them"):
         StateSupport(states, policies=torch.zeros(903)).heldout_policy_distances()
+
+
+def test_the_policy_yardstick_is_the_median_of_the_held_out_policies_distances():
+    by_policy = {"a": 0.4, "b": 1.9, "c": 0.7, "d": 1.0}
+    assert policy_yardstick(by_policy) == pytest.approx(float(np.median(list(by_policy.values()))))  # 0.85
+    with pytest.raises(ValueError, match="at least one held-out policy"):
+        policy_yardstick({})

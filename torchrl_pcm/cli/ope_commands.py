@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import statistics
-
 from torchrl_pcm.cli.commands import _policies, _print_values, _read_true_values, _write_json
 
 
@@ -63,7 +61,7 @@ def _ope_kwargs(args, model, env_id) -> dict:
 
 
 def cmd_evaluate(args) -> None:
-    from torchrl_pcm.evaluation import evaluate
+    from torchrl_pcm.evaluation import evaluate, policy_yardstick
 
     model, env_id, policies = _model_and_policies(args)
     kwargs = _ope_kwargs(args, model, env_id)
@@ -73,7 +71,7 @@ def cmd_evaluate(args) -> None:
         support = kwargs["support"]
         by_policy = support.heldout_policy_distances() if support.policy_count > 1 else {}
         policies = (f", each of {len(by_policy)} behaviour policies' states (median) "
-                    f"{statistics.median(by_policy.values()):.2f} from the other policies'" if by_policy else "")
+                    f"{policy_yardstick(by_policy):.2f} from the other policies'" if by_policy else "")
         print(f"support: median distance of the imagined states to the nearest state of {args.data}, in its "
               f"standard deviations; its own held-out episodes lie {support.heldout_distance():.2f} "
               f"from the rest{policies}")

@@ -4,7 +4,7 @@ from torchrl_pcm.evaluation.ope import evaluate, rollout_returns, starting_obser
 from torchrl_pcm.evaluation.results import ValueEstimate
 from torchrl_pcm.evaluation.returns import behaviour_values, discounted_return
 from torchrl_pcm.evaluation.selection import SelectionResult, select
-from torchrl_pcm.evaluation.support import StateSupport
+from torchrl_pcm.evaluation.support import StateSupport, policy_yardstick
 from torchrl_pcm.evaluation.true_value import true_value
 
 __all__ = [
@@ -14,6 +14,7 @@ __all__ = [
     "behaviour_values",
     "discounted_return",
     "evaluate",
+    "policy_yardstick",
     "rollout_returns",
     "select",
     "starting_observations",

@@ -14,11 +14,12 @@ the median distance of its imagined states (``ValueEstimate.support_distance``).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import statistics
+from collections.abc import Mapping, Sequence
 
 import torch
 
-__all__ = ["StateSupport"]
+__all__ = ["StateSupport", "policy_yardstick"]
 
 _CHUNK_ELEMENTS = 1 << 24  # query rows x reference rows per distance matrix: 64 MiB of float32
 
@@ -156,3 +157,16 @@ class StateSupport:
         rest = self._states[self._subset(torch.nonzero(~inside).squeeze(-1), self.max_reference, self.seed)]
         query = self._states[self._subset(torch.nonzero(inside).squeeze(-1), 4096, seed)]
         return float(self._distances(query, rest / self.scale).median())
+
+
+def policy_yardstick(distances: Mapping[object, float]) -> float:
+    """The one number of :meth:`StateSupport.heldout_policy_distances` (keyed by index or name):
+    the median over the held-out behaviour policies.
+
+    Examples:
+        >>> policy_yardstick({"a": 0.6, "b": 0.9, "c": 1.5})
+        0.9
+    """
+    if not distances:
+        raise ValueError("policy_yardstick needs the distance of at least one held-out policy")
+    return float(statistics.median(distances.values()))
