@@ -136,11 +136,12 @@ def test_benchmark_flags_override_the_preset(captured):
         TrainingConfig.batch_episodes, TrainingConfig.chunk_len)
     assert cli.main(["benchmark", "--preset", "hopper-builtin", "--batch-episodes", "16", "--chunk-len", "40",
                      "--action-stride", "4", "--encoder-warmup", "100", "--input-noise", "0.1",
-                     "--rollout-encoder", "predicted", "--holdout-split", "policies", "--holdout-fraction", "0.3"]) == 0
+                     "--rollout-encoder", "predicted", "--holdout-split", "policies", "--holdout-fraction", "0.3",
+                     "--embedding-dropout", "0.2"]) == 0
     trained = captured[-1].training_config("PCM", 0)
     assert (trained.batch_episodes, trained.chunk_len, trained.action_stride, trained.encoder_warmup,
-            trained.input_noise, trained.rollout_encoder, trained.holdout_split, trained.holdout_fraction) == (
-        16, 40, 4, 100, 0.1, "predicted", "policies", 0.3)
+            trained.input_noise, trained.rollout_encoder, trained.holdout_split, trained.holdout_fraction,
+            trained.embedding_dropout) == (16, 40, 4, 100, 0.1, "predicted", "policies", 0.3, 0.2)
     # the old flag names are aliases
     assert cli.main(["benchmark", "--preset", "hopper-builtin", "--horizon", "40", "--rollouts", "2"]) == 0
     assert (captured[-1].eval_max_steps, captured[-1].num_rollouts) == (40, 2)

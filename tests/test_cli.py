@@ -124,13 +124,13 @@ def test_train_takes_the_batch_composition_schedule_and_loss_horizon(dataset_dir
                  "--batch-composition", "streams", "--lr-schedule", "cosine", "--rollout-steps", "3",
                  "--rollout-stride", "2", "--action-stride", "3", "--encoder-warmup", "10",
                  "--input-noise", "0.05", "--rollout-encoder", "predicted", "--holdout-split", "latest",
-                 "--holdout-fraction", "0.25"]) == 0
+                 "--holdout-fraction", "0.25", "--embedding-dropout", "0.3"]) == 0
     payload = torch.load(tmp_path / "m" / "last.pt", weights_only=True)
     config = payload["trainer_config"]
     assert (config["batch_composition"], config["lr_schedule"], config["rollout_steps"],
             config["rollout_stride"], config["action_stride"], config["encoder_warmup"],
-            config["input_noise"], config["rollout_encoder"], config["holdout_split"], config["holdout_fraction"]) == (
-        "streams", "cosine", 3, 2, 3, 10, 0.05, "predicted", "latest", 0.25)
+            config["input_noise"], config["rollout_encoder"], config["holdout_split"], config["holdout_fraction"],
+            config["embedding_dropout"]) == ("streams", "cosine", 3, 2, 3, 10, 0.05, "predicted", "latest", 0.25, 0.3)
     assert payload["t0"].shape == (config["batch_episodes"],)  # one position per stream
 
 

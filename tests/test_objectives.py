@@ -137,6 +137,8 @@ def test_bad_arguments_are_named():
         PCMLoss(make_model(), input_noise=-0.1)
     with pytest.raises(ValueError, match="rollout_encoder must be one of"):
         PCMLoss(make_model(), rollout_steps=3, rollout_encoder="imagined")
+    with pytest.raises(ValueError, match=r"embedding_dropout must be in \[0, 1\)"):
+        PCMLoss(make_model(), embedding_dropout=1.0)
     with pytest.raises(ValueError, match=r"\[B, T, obs_dim\]"):
         PCMLoss(make_model())(chunk()[:, 0])
 
@@ -166,6 +168,31 @@ def test_input_noise_perturbs_what_the_dynamics_read_and_scores_them_against_the
         torch.testing.assert_close(noisy["action_nll"], clean["action_nll"])
     model.eval()  # a holdout score: no noise
     torch.testing.assert_close(PCMLoss(model, input_noise=sigma)(td)["dynamics_mse"],
+                               PCMLoss(model)(td)["dynamics_mse"])
+
+
+def test_embedding_dropout_gives_the_dropped_steps_dynamics_the_start_embedding():
+    model = make_model()
+    td = chunk()
+    embeddings, _ = model.sequence(td["observation"], td["action"])
+    start = model.initial_state(td.shape).get("embedding")
+    model.train()
+    torch.manual_seed(3)
+    dropped = torch.rand(td.shape) < 0.5  # the draw PCMLoss makes, with the same seed
+    assert dropped.any() and not dropped.all()
+    by_hand_embeddings = torch.where(dropped.unsqueeze(-1), start, embeddings)
+    pred = model.predict(td["observation"], td["action"], by_hand_embeddings)
+    target = model.normalize_targets(td["observation"], td["next", "observation"], td["next", "reward"])
+    torch.manual_seed(3)
+    out = PCMLoss(model, embedding_dropout=0.5, dynamics_loss="mse")(td)
+    torch.testing.assert_close(out["dynamics_mse"], (pred.loc - target).pow(2).mean())
+    clean = PCMLoss(model, dynamics_loss="mse")(td)
+    assert not torch.allclose(out["dynamics_mse"], clean["dynamics_mse"])
+    # the decoder and the encoder's carried state read the real embeddings
+    torch.testing.assert_close(out["action_nll"], clean["action_nll"])
+    torch.testing.assert_close(out["pcm", "embedding"], clean["pcm", "embedding"])
+    model.eval()  # a holdout score: every step's own embedding
+    torch.testing.assert_close(PCMLoss(model, embedding_dropout=0.5)(td)["dynamics_mse"],
                                PCMLoss(model)(td)["dynamics_mse"])
 
 

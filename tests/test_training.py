@@ -284,6 +284,8 @@ def test_config_errors_are_named():
         TrainingConfig(action_stride=0)
     with pytest.raises(ValueError, match="input_noise must be a std >= 0"):
         TrainingConfig(input_noise=-0.01)
+    with pytest.raises(ValueError, match="embedding_dropout must be a probability"):
+        TrainingConfig(embedding_dropout=1.5)
     with pytest.raises(ValueError, match="TrainingConfig.rollout_encoder must be one of"):
         TrainingConfig(rollout_encoder="imagined")
     with pytest.raises(ValueError, match="TrainingConfig.holdout_split must be one of"):

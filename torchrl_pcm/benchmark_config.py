@@ -58,7 +58,7 @@ class BenchmarkConfig:
         confidence: level of the reported intervals (coverage is measured at this level).
         selection_metric: the holdout score that picks each model's kept weights (see
             :class:`~torchrl_pcm.training.TrainingConfig`).
-        holdout_split, holdout_fraction, batch_composition, lr_schedule, rollout_steps, rollout_stride, rollout_encoder, action_stride, encoder_warmup, input_noise: as in
+        holdout_split, holdout_fraction, batch_composition, lr_schedule, rollout_steps, rollout_stride, rollout_encoder, action_stride, encoder_warmup, input_noise, embedding_dropout: as in
             :class:`~torchrl_pcm.training.TrainingConfig`.
         num_rollouts, eval_max_steps, gamma: OPE settings (``evaluate(num_rollouts=,
             max_steps=eval_max_steps)``); ``eval_max_steps=None`` uses ``max_steps``. The true
@@ -116,6 +116,7 @@ class BenchmarkConfig:
     action_stride: int = TrainingConfig.action_stride
     encoder_warmup: int | float = TrainingConfig.encoder_warmup
     input_noise: float = TrainingConfig.input_noise
+    embedding_dropout: float = TrainingConfig.embedding_dropout
     num_rollouts: int = 10
     eval_max_steps: int | None = None
     gamma: float = DEFAULT_GAMMA
@@ -166,6 +167,7 @@ class BenchmarkConfig:
             batch_composition=self.batch_composition, lr_schedule=self.lr_schedule,
             rollout_steps=self.rollout_steps, rollout_stride=self.rollout_stride, rollout_encoder=self.rollout_encoder,
             action_stride=self.action_stride, encoder_warmup=self.encoder_warmup, input_noise=self.input_noise,
+            embedding_dropout=self.embedding_dropout,
             max_updates=self.max_updates, max_time_s=self.max_time_s, seed=seed,
             batch_episodes=self.batch_episodes, chunk_len=self.chunk_len, lr=self.lr,
             action_weight=self.action_weight if kind == "PCM" else 0.0,

@@ -69,6 +69,12 @@ class PCMLoss(LossModule):
             to steer states that left the data back to it, against compounding error in imagined
             rollouts. The encoder and the decoder read the real observations; a model in eval
             mode (the holdout scores) gets no noise. ``0`` (default): none.
+        embedding_dropout: ``p`` (PCM only): while training, each step's dynamics read the
+            encoder's start embedding (the one that knows nothing of the policy) in place of
+            their own with probability ``p``, so the dynamics cannot lean on every detail of the
+            embedding of the episode at hand: on held-out episodes and in imagined rollouts the
+            embedding is never the one it trained on. The decoder reads the real embedding; a
+            model in eval mode gets none. ``0`` (default): none.
         condition_on_policy: ``False`` (PCM only; the warm-up of
             ``TrainingConfig.encoder_warmup``): every step's dynamics read the encoder's start
             embedding, a constant, and neither the encoder nor the decoder runs, so the update
@@ -132,6 +138,7 @@ class PCMLoss(LossModule):
         input_noise: float = 0.0,
         condition_on_policy: bool = True,
         rollout_encoder: str = "data",
+        embedding_dropout: float = 0.0,
     ):
         super().__init__()
         if dynamics_loss not in ("nll", "mse"):
@@ -146,6 +153,8 @@ class PCMLoss(LossModule):
             raise ValueError(f"action_stride must be >= 1 (1: decode every step), got {action_stride}")
         if rollout_encoder not in ROLLOUT_ENCODERS:
             raise ValueError(f"rollout_encoder must be one of {ROLLOUT_ENCODERS}, got {rollout_encoder!r}")
+        if not 0 <= embedding_dropout < 1:
+            raise ValueError(f"embedding_dropout must be in [0, 1) (0: none), got {embedding_dropout}")
         if not input_noise >= 0:
             raise ValueError(f"input_noise must be >= 0 (0: none), got {input_noise}")
         # stored as a plain attribute: LossModule's convert_to_functional is not needed here
@@ -162,6 +171,7 @@ class PCMLoss(LossModule):
         self.input_noise = input_noise
         self.condition_on_policy = condition_on_policy
         self.rollout_encoder = rollout_encoder
+        self.embedding_dropout = embedding_dropout
 
     @property
     def in_keys(self):
@@ -210,7 +220,11 @@ class PCMLoss(LossModule):
         dyn_obs = obs  # what the dynamics read: with input noise, a perturbed copy
         if self.input_noise > 0 and model.training:
             dyn_obs = obs + self.input_noise * model.obs_std * torch.randn_like(obs)
-        pred = model.predict(dyn_obs, action, embeddings)
+        dyn_embeddings = embeddings
+        if conditioned and self.embedding_dropout > 0 and model.training:
+            dropped = torch.rand(steps, device=obs.device) < self.embedding_dropout
+            dyn_embeddings = torch.where(dropped.unsqueeze(-1), model.initial_state(steps).get("embedding"), embeddings)
+        pred = model.predict(dyn_obs, action, dyn_embeddings)
         target = model.normalize_targets(
             dyn_obs, tensordict.get(k.next_observation), tensordict.get(k.reward)
         )

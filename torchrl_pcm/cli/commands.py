@@ -179,7 +179,8 @@ def cmd_true_value(args) -> None:
 def _batch_flags(args) -> dict:
     """The flags of the parser's batch group (``_add_batch_args``): train and benchmark pass them on."""
     return {name: getattr(args, name) for name in ("holdout_split", "holdout_fraction", "batch_episodes", "chunk_len", "batch_composition",
-            "lr_schedule", "rollout_steps", "rollout_stride", "rollout_encoder", "action_stride", "encoder_warmup", "input_noise")}
+            "lr_schedule", "rollout_steps", "rollout_stride", "rollout_encoder", "action_stride", "encoder_warmup", "input_noise",
+            "embedding_dropout")}
 
 
 def cmd_train(args) -> None:

@@ -124,6 +124,10 @@ def _add_batch_args(p) -> None:
                    help="train the dynamics on observations perturbed by Gaussian noise of SIGMA data stds, "
                         "scored against the real next observation, against compounding error "
                         f"(default {TrainingConfig.input_noise}: none)")
+    p.add_argument("--embedding-dropout", type=float, default=None, metavar="P",
+                   help="PCM: while training, each step's dynamics read the encoder's start embedding in place "
+                        "of their own with probability P, so they cannot lean on the details of one episode's "
+                        f"embedding (default {TrainingConfig.embedding_dropout}: none)")
 
 
 def _count_or_fraction(text: str) -> int | float:

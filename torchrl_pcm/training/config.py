@@ -65,6 +65,10 @@ class TrainingConfig:
             of ``sigma`` data stds, scored against the real next observation, so the model
             learns to pull drifting imagined states back to the data (``PCMLoss(input_noise=)``);
             ``0`` (default): none. The holdout scores are noise-free.
+        embedding_dropout: ``p`` (PCM): each step's dynamics read the encoder's start embedding in
+            place of their own with probability ``p`` while training, so they cannot lean on the
+            details of the embedding of the episode at hand (``PCMLoss(embedding_dropout=)``);
+            ``0`` (default): none. The holdout scores read every step's own embedding.
         checkpoint_every: updates between checkpoints (0: only at the end and at best scores).
         seed: seeds the split, the batch sampling, dropout and the initial weights.
         logger: ``"csv"``, ``"wandb"`` (offline unless WANDB_MODE says otherwise),
@@ -136,6 +140,7 @@ class TrainingConfig:
     rollout_encoder: str = "data"
     action_stride: int = 4
     input_noise: float = 0.0
+    embedding_dropout: float = 0.0
     checkpoint_every: int = 1000
     seed: int = 0
     logger: str | Logger | None = "csv"
@@ -213,5 +218,8 @@ class TrainingConfig:
                              f"count of updates (an int >= 0), got {w!r}")
         if isinstance(self.input_noise, bool) or not self.input_noise >= 0:
             raise ValueError(f"TrainingConfig.input_noise must be a std >= 0 (0: none), got {self.input_noise!r}")
+        if isinstance(self.embedding_dropout, bool) or not 0 <= self.embedding_dropout < 1:
+            raise ValueError("TrainingConfig.embedding_dropout must be a probability in [0, 1) (0: none), "
+                             f"got {self.embedding_dropout!r}")
         if not 0.0 < self.holdout_fraction < 1.0:
             raise ValueError(f"holdout_fraction must be in (0, 1), got {self.holdout_fraction}")

@@ -159,7 +159,8 @@ class WorldModelTrainer(HoldoutMixin, CheckpointMixin):
                        rollout_steps=c.rollout_steps if rollout_steps is None else rollout_steps,
                        rollout_weight=c.rollout_weight, rollout_stride=c.rollout_stride,
                        rollout_encoder=c.rollout_encoder,
-                       action_stride=c.action_stride, input_noise=c.input_noise, count_reducer=count_reducer)
+                       action_stride=c.action_stride, input_noise=c.input_noise,
+                       embedding_dropout=c.embedding_dropout, count_reducer=count_reducer)
 
     def _is_main(self) -> bool:
         return self.dist is None or self.dist.is_main
