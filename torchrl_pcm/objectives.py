@@ -73,8 +73,9 @@ class PCMLoss(LossModule):
             encoder's start embedding (the one that knows nothing of the policy) in place of
             their own with probability ``p``, so the dynamics cannot lean on every detail of the
             embedding of the episode at hand: on held-out episodes and in imagined rollouts the
-            embedding is never the one it trained on. The decoder reads the real embedding; a
-            model in eval mode gets none. ``0`` (default): none.
+            embedding is never the one it trained on. The one-step term only: the decoder and
+            the open-loop chains (``rollout_steps > 1``) read the real embeddings; a model in
+            eval mode gets none. ``0`` (default): none.
         condition_on_policy: ``False`` (PCM only; the warm-up of
             ``TrainingConfig.encoder_warmup``): every step's dynamics read the encoder's start
             embedding, a constant, and neither the encoder nor the decoder runs, so the update
