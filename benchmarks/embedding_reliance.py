@@ -26,6 +26,7 @@ import torch
 from torchrl_pcm.data import TrajectoryDataset
 from torchrl_pcm.keys import MASK
 from torchrl_pcm.metrics import absolute_error
+from torchrl_pcm.training import TrainingConfig
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
 SOURCES = ("own", "start", "same policy", "other policy")
@@ -74,7 +75,7 @@ def rows(run: Path, data: Path | None = None) -> list[dict]:
     out = []
     for seed, by_name in results["estimate_details"]["PCM"].items():
         model = PolicyConditionedWorldModel.load(run / f"seed{seed}" / "pcm.pt").eval()
-        train, holdout = dataset.split(c.get("holdout_fraction", 0.1), seed=int(seed),
+        train, holdout = dataset.split(c.get("holdout_fraction", TrainingConfig.holdout_fraction), seed=int(seed),
                                        by=c.get("holdout_split", "episodes"))
         row = {"seed": int(seed), "ope_error": absolute_error(truth, [by_name[n]["value"] for n in names])}
         row.update({f"train {s}": e for s, e in one_step_errors(model, train).items()})

@@ -76,7 +76,8 @@ def points(run: Path, kind: str, data: Path | None = None, horizons=(), snapshot
     for seed, by_name in results["estimate_details"][kind].items():
         model = PolicyConditionedWorldModel.load(run / f"seed{seed}" / f"{kind.lower()}.pt").eval()
         config = TrainingConfig(seed=int(seed), logger=None, progress=False,
-                                holdout_split=results["config"].get("holdout_split", "episodes"))
+                                holdout_split=results["config"].get("holdout_split", "episodes"),
+                                holdout_fraction=results["config"].get("holdout_fraction", TrainingConfig.holdout_fraction))
         trainer = WorldModelTrainer(model, dataset, config)  # the run's own holdout split
         one_step = trainer.member_holdout_errors()
         replay = replay_errors(model, trainer.holdout_data)
