@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import pytest
 import torch
@@ -82,9 +83,19 @@ def ray():
     ray = pytest.importorskip("ray", reason="Ray is not installed: pip install torchrl-pcm[ray]")
     import logging
 
-    ray.init(num_cpus=2, include_dashboard=False, logging_level=logging.WARNING)
-    yield ray
-    ray.shutdown()
+    # the workers unpickle this module's KillOnce, so they must import `tests`: Ray 2.10 does not
+    # give them the driver's path when the driver is a pytest-xdist worker; its environment they get
+    root, old = str(Path(__file__).resolve().parents[1]), os.environ.get("PYTHONPATH")
+    os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (root, old) if p)
+    try:
+        ray.init(num_cpus=2, include_dashboard=False, logging_level=logging.WARNING)
+        yield ray
+        ray.shutdown()
+    finally:
+        if old is None:
+            os.environ.pop("PYTHONPATH")
+        else:
+            os.environ["PYTHONPATH"] = old
 
 
 @pytest.fixture(scope="module")
