@@ -36,6 +36,17 @@ def data_folders(parser, runs: list[Path], data: list[Path] | None) -> list[Path
     return data * len(runs) if len(data) == 1 else data
 
 
+def run_training_config(results: dict, seed: int):
+    """The :class:`~torchrl_pcm.training.TrainingConfig` fields that decide a finished run's holdout
+    split for ``seed`` (its ``holdout_split`` and ``holdout_fraction``), quiet: to rebuild that split."""
+    from torchrl_pcm.training import TrainingConfig
+
+    c = results["config"]
+    return TrainingConfig(seed=int(seed), logger=None, progress=False,
+                          holdout_split=c.get("holdout_split", TrainingConfig.holdout_split),
+                          holdout_fraction=c.get("holdout_fraction", TrainingConfig.holdout_fraction))
+
+
 def fqe_setting(fits: dict, config: dict) -> tuple[float, int]:
     """The (learning rate, target update interval) of one seed's FQE fits in a ``results.json``
     (``training.FQE.SEED``; runs made before the benchmark recorded them: the ``config``'s)."""

@@ -23,10 +23,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from benchmarks._tables import run_training_config
 from torchrl_pcm.data import TrajectoryDataset
 from torchrl_pcm.keys import MASK
 from torchrl_pcm.metrics import absolute_error
-from torchrl_pcm.training import TrainingConfig
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
 SOURCES = ("own", "start", "same policy", "other policy")
@@ -36,9 +36,9 @@ def donors(policy_ids: torch.Tensor, same_policy: bool, seed: int = 0) -> torch.
     """For each episode another one of the same policy (or of another policy), at random; itself
     where there is none."""
     g = torch.Generator().manual_seed(seed)
-    picks = []
-    for i, p in enumerate(policy_ids.tolist()):
-        pool = [j for j, q in enumerate(policy_ids.tolist()) if j != i and (q == p) == same_policy]
+    ids, picks = policy_ids.tolist(), []
+    for i, p in enumerate(ids):
+        pool = [j for j, q in enumerate(ids) if j != i and (q == p) == same_policy]
         picks.append(pool[int(torch.randint(len(pool), (1,), generator=g))] if pool else i)
     return torch.tensor(picks)
 
@@ -68,15 +68,14 @@ def one_step_errors(model: PolicyConditionedWorldModel, split) -> dict[str, floa
 
 def rows(run: Path, data: Path | None = None) -> list[dict]:
     results = json.loads((run / "results.json").read_text())
-    c = results["config"]
     names = list(results["true_values"])
     truth = [results["true_values"][n]["value"] for n in names]
     dataset = TrajectoryDataset.load(data or run / "data")
     out = []
     for seed, by_name in results["estimate_details"]["PCM"].items():
         model = PolicyConditionedWorldModel.load(run / f"seed{seed}" / "pcm.pt").eval()
-        train, holdout = dataset.split(c.get("holdout_fraction", TrainingConfig.holdout_fraction), seed=int(seed),
-                                       by=c.get("holdout_split", "episodes"))
+        cfg = run_training_config(results, seed)
+        train, holdout = dataset.split(cfg.holdout_fraction, seed=cfg.seed, by=cfg.holdout_split)
         row = {"seed": int(seed), "ope_error": absolute_error(truth, [by_name[n]["value"] for n in names])}
         row.update({f"train {s}": e for s, e in one_step_errors(model, train).items()})
         row.update({f"holdout {s}": e for s, e in one_step_errors(model, holdout).items()})

@@ -30,11 +30,12 @@ import torch
 from scipy import stats
 from torchrl.envs.utils import ExplorationType
 
+from benchmarks._tables import run_training_config
 from torchrl_pcm.data import TrajectoryDataset
 from torchrl_pcm.data.sac_run import sac_actor
 from torchrl_pcm.metrics import absolute_error
 from torchrl_pcm.objectives import PCMLoss
-from torchrl_pcm.training import TrainingConfig, WorldModelTrainer
+from torchrl_pcm.training import WorldModelTrainer
 from torchrl_pcm.training.validation import behaviour_value_errors, replay_errors
 from torchrl_pcm.world_model import PolicyConditionedWorldModel
 
@@ -75,10 +76,7 @@ def points(run: Path, kind: str, data: Path | None = None, horizons=(), snapshot
     out = []
     for seed, by_name in results["estimate_details"][kind].items():
         model = PolicyConditionedWorldModel.load(run / f"seed{seed}" / f"{kind.lower()}.pt").eval()
-        config = TrainingConfig(seed=int(seed), logger=None, progress=False,
-                                holdout_split=results["config"].get("holdout_split", "episodes"),
-                                holdout_fraction=results["config"].get("holdout_fraction", TrainingConfig.holdout_fraction))
-        trainer = WorldModelTrainer(model, dataset, config)  # the run's own holdout split
+        trainer = WorldModelTrainer(model, dataset, run_training_config(results, seed))  # the run's own holdout split
         one_step = trainer.member_holdout_errors()
         replay = replay_errors(model, trainer.holdout_data)
         episodes = trainer.holdout_data
