@@ -4,7 +4,9 @@
         /tmp/rep/hopper-pam-equal --plot docs/img/replay-hopper-budgets.png
 
 Reads each ``torchrl-pcm benchmark --out DIR`` folder's ``results.json`` (the runs must share
-their targets and true values, e.g. via ``--reuse``) and prints one row per run and method:
+their targets and true values, e.g. via ``--reuse``) and prints one row per run and method; a
+run given as ``DIR,DIR2,...`` is one setting whose seeds were run into several folders (e.g.
+``--seeds 3 4`` added later), its row over all their seeds:
 updates, training CPU-s and wall-s per model (``train_cpu_s``, kept since the benchmark records
 it), best holdout MSE, the OPE metrics (mean ± std over seeds) and the imagined episode length
 of the target that lives longest in the real env. ``--plot`` draws the OPE error against the
@@ -45,7 +47,7 @@ def rows(run: Path) -> list[dict]:
         summary = results["summary"][kind]
         fqe = kind == "FQE"  # no model: fitted steps per target, no holdout, no imagined episodes
         out.append({
-            "run": run.name, "method": kind, "targets": sorted(truth),
+            "run": run.name, "method": kind, "targets": sorted(truth), "seeds": seeds,
             "updates": _fqe_budget([by_seed[s] for s in seeds], results["config"]) if fqe else by_seed[seeds[0]]["updates"],
             "cpu_s": [by_seed[s]["train_cpu_s"] for s in seeds], "wall_s": [by_seed[s]["train_s"] for s in seeds],
             "holdout": None if fqe else [by_seed[s]["holdout_mse"] for s in seeds],
@@ -56,6 +58,32 @@ def rows(run: Path) -> list[dict]:
                                                  for s in seeds],
         })
     return out
+
+
+_PER_SEED = ("seeds", "cpu_s", "wall_s", "holdout", "error", "spearman", "regret", "imagined_length")
+
+
+def setting_rows(spec: str) -> list[dict]:
+    """:func:`rows` of one setting whose seeds lie in the comma-separated folders of ``spec``."""
+    merged: dict[str, dict] = {}
+    joined: dict[str, int] = {}  # method -> folders added to its first one
+    for folder in (Path(p) for p in spec.split(",")):
+        for r in rows(folder):
+            first = merged.setdefault(r["method"], r)
+            if first is r:
+                continue
+            if r["updates"] != first["updates"] or r["targets"] != first["targets"]:
+                raise SystemExit(f"{folder}: {r['method']} differs from {first['run']} in updates or targets: "
+                                 "join only the seeds of one setting")
+            if set(r["seeds"]) & set(first["seeds"]):
+                raise SystemExit(f"{folder}: {r['method']} seeds {sorted(set(r['seeds']) & set(first['seeds']))} "
+                                 f"are in {first['run']} too: each seed once")
+            for key in _PER_SEED:
+                first[key] = None if first[key] is None else first[key] + r[key]
+            joined[r["method"]] = joined.get(r["method"], 0) + 1
+    for method, n in joined.items():
+        merged[method]["run"] += f" (+{n} folder{'s' * (n > 1)})"
+    return list(merged.values())
 
 
 def optional(xs, fmt) -> str:
@@ -81,10 +109,11 @@ def plot(records: list[dict], path: Path) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("runs", type=Path, nargs="+", help="finished benchmark --out folders on the same targets")
+    parser.add_argument("runs", nargs="+", help="finished benchmark --out folders on the same targets "
+                        "(DIR,DIR2: one setting's seeds in several folders)")
     parser.add_argument("--plot", type=Path, help="write the figure here")
     args = parser.parse_args()
-    records = [r for run in args.runs for r in rows(run)]
+    records = [r for spec in args.runs for r in setting_rows(spec)]
     if len({tuple(r["targets"]) for r in records}) > 1:
         raise SystemExit("the runs have different targets: compare runs made with --reuse of one run")
     r0 = records[0]
