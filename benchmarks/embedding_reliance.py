@@ -74,8 +74,7 @@ def rows(run: Path, data: Path | None = None) -> list[dict]:
     out = []
     for seed, by_name in results["estimate_details"]["PCM"].items():
         model = PolicyConditionedWorldModel.load(run / f"seed{seed}" / "pcm.pt").eval()
-        cfg = run_training_config(results, seed)
-        train, holdout = dataset.split(cfg.holdout_fraction, seed=cfg.seed, by=cfg.holdout_split)
+        train, holdout = run_training_config(results, seed).split(dataset)
         row = {"seed": int(seed), "ope_error": absolute_error(truth, [by_name[n]["value"] for n in names])}
         row.update({f"train {s}": e for s, e in one_step_errors(model, train).items()})
         row.update({f"holdout {s}": e for s, e in one_step_errors(model, holdout).items()})

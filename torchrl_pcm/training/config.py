@@ -172,6 +172,15 @@ class TrainingConfig:
         w = self.encoder_warmup
         return w if isinstance(w, int) else int(w * self.max_updates)
 
+    def split(self, dataset):
+        """``(train, holdout)`` of ``dataset`` as a trainer with this config splits it (its
+        ``holdout_fraction``, ``holdout_split`` and ``seed``): what rebuilds a finished run's holdout.
+
+        Examples:
+            >>> # train, holdout = TrainingConfig(seed=1).split(dataset)
+        """
+        return dataset.split(self.holdout_fraction, seed=self.seed, by=self.holdout_split)
+
     def learning_rate(self, updates: int) -> float:
         """The learning rate of the update after ``updates`` updates.
 

@@ -102,7 +102,7 @@ class WorldModelTrainer(HoldoutMixin, CheckpointMixin):
         # the holdout score is one-step: the open-loop term (rollout_steps > 1) would only cost time
         self._holdout_loss = self._make_loss(rollout_steps=1)
         self.optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-        train_set, holdout_set = dataset.split(config.holdout_fraction, seed=config.seed, by=config.holdout_split)
+        train_set, holdout_set = config.split(dataset)
         #: the held-out episodes (a dataset: their info and policy ids), which the scores are computed on
         self.holdout_set = holdout_set
         self.device = next(model.parameters()).device
