@@ -19,6 +19,17 @@ def cell(xs, fmt=".3f") -> str:
     return f"{np.mean(xs):{fmt}} ± {sd(xs):{fmt}}"
 
 
+def folders(spec) -> list[Path]:
+    """The folders of one setting given as ``DIR`` or ``DIR,DIR2,...`` (its seeds run into several)."""
+    return [Path(p) for p in str(spec).split(",")]
+
+
+def label(spec) -> str:
+    """A setting's name in the tables: its first folder's, ``(+N folders)`` when joined from more."""
+    first, *rest = folders(spec)
+    return first.name + (f" (+{len(rest)} folder{'s' * (len(rest) > 1)})" if rest else "")
+
+
 def runs_parser(description: str, runs_help: str) -> argparse.ArgumentParser:
     """The command line of a script over finished runs: the run folders and ``--data``."""
     parser = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -29,8 +40,9 @@ def runs_parser(description: str, runs_help: str) -> argparse.ArgumentParser:
 
 
 def data_folders(parser, runs: list[Path], data: list[Path] | None) -> list[Path]:
-    """Each run's dataset folder: ``--data`` gives one for all runs or one per run, else ``RUN/data``."""
-    data = data or [run / "data" for run in runs]
+    """Each run's dataset folder: ``--data`` gives one for all runs or one per run, else ``RUN/data``
+    (a ``DIR,DIR2`` run's first folder's)."""
+    data = data or [folders(run)[0] / "data" for run in runs]
     if len(data) not in (1, len(runs)):
         parser.error(f"--data takes one folder or one per run ({len(runs)}), got {len(data)}")
     return data * len(runs) if len(data) == 1 else data

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks._tables import cell, fqe_setting, save_figure, sd
+from benchmarks._tables import cell, folders, fqe_setting, label, save_figure, sd
 
 
 def _fqe_budget(fits: list[dict], config: dict) -> str:
@@ -47,7 +47,7 @@ def rows(run: Path) -> list[dict]:
         summary = results["summary"][kind]
         fqe = kind == "FQE"  # no model: fitted steps per target, no holdout, no imagined episodes
         out.append({
-            "run": run.name, "method": kind, "targets": sorted(truth), "seeds": seeds,
+            "run": run.name, "method": kind, "targets": sorted(truth), "seeds": seeds, "folders": [run] * len(seeds),
             "updates": _fqe_budget([by_seed[s] for s in seeds], results["config"]) if fqe else by_seed[seeds[0]]["updates"],
             "cpu_s": [by_seed[s]["train_cpu_s"] for s in seeds], "wall_s": [by_seed[s]["train_s"] for s in seeds],
             "holdout": None if fqe else [by_seed[s]["holdout_mse"] for s in seeds],
@@ -60,14 +60,13 @@ def rows(run: Path) -> list[dict]:
     return out
 
 
-_PER_SEED = ("seeds", "cpu_s", "wall_s", "holdout", "error", "spearman", "regret", "imagined_length")
+_PER_SEED = ("seeds", "folders", "cpu_s", "wall_s", "holdout", "error", "spearman", "regret", "imagined_length")
 
 
 def setting_rows(spec: str) -> list[dict]:
     """:func:`rows` of one setting whose seeds lie in the comma-separated folders of ``spec``."""
     merged: dict[str, dict] = {}
-    joined: dict[str, int] = {}  # method -> folders added to its first one
-    for folder in (Path(p) for p in spec.split(",")):
+    for folder in folders(spec):
         for r in rows(folder):
             first = merged.setdefault(r["method"], r)
             if first is r:
@@ -80,9 +79,8 @@ def setting_rows(spec: str) -> list[dict]:
                                  f"are in {first['run']} too: each seed once")
             for key in _PER_SEED:
                 first[key] = None if first[key] is None else first[key] + r[key]
-            joined[r["method"]] = joined.get(r["method"], 0) + 1
-    for method, n in joined.items():
-        merged[method]["run"] += f" (+{n} folder{'s' * (n > 1)})"
+    for r in merged.values():
+        r["run"] = label(spec)
     return list(merged.values())
 
 

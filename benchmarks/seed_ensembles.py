@@ -3,8 +3,9 @@ and do its intervals cover the truth?
 
     PYTHONPATH=. python benchmarks/seed_ensembles.py /tmp/sacrep/pcm-8000 /tmp/sacrep/pam-8000 --data /tmp/cal/hc-sac/data --plot p.png
 
-Reads finished single-model runs (``torchrl-pcm benchmark --out DIR`` with two or more seeds) and
-joins each method's seed models into one ensemble with
+Reads finished single-model runs (``torchrl-pcm benchmark --out DIR`` with two or more seeds; a
+run given as ``DIR,DIR2,...`` is one setting whose seeds were run into several folders, as in
+``compare_runs.py``, which refuses a seed given twice) and joins each method's seed models into one ensemble with
 :meth:`~torchrl_pcm.PolicyConditionedWorldModel.from_members` (what ``torchrl-pcm evaluate
 --model a.pt b.pt c.pt`` does). It rolls the ensemble out two ways (``member_sampling``):
 ``trajectory``, each rollout following one member and the value the members' mean (the average of
@@ -18,8 +19,8 @@ use the run's first seed. The ensemble's training cost is the sum of its members
 adds the check a user can make from data alone: on runs whose seeds share one holdout
 (``--holdout-split latest`` or ``policies``), each held-out episode's own policy is evaluated in
 the ensemble (``mean``, sampling as it did) and the interval's coverage of those episodes' real
-returns is printed beside the targets'. Scores are kept in ``RUN/seed_ensemble.json`` and read
-back on the next call.
+returns is printed beside the targets'. Scores are kept in ``RUN/seed_ensemble.json`` (a join's in
+its first folder, named by the others too) and read back on the next call.
 """
 
 from __future__ import annotations
@@ -31,7 +32,8 @@ import numpy as np
 import torch
 from torchrl.envs.utils import ExplorationType
 
-from benchmarks._tables import cell, data_folders, runs_parser, save_figure
+from benchmarks._tables import cell, data_folders, folders, label, runs_parser, save_figure
+from benchmarks.compare_runs import setting_rows
 from benchmarks.ensemble_propagation import _ope_kwargs, estimates_per_way
 from benchmarks.validation_measures import snapshot_policies
 from torchrl_pcm.benchmark import make_policies
@@ -61,22 +63,25 @@ def behaviour_check(model, dataset, config: dict, seed: int, snapshots: Path) ->
     return {"coverage": float(np.mean(inside)), "real": real.tolist(), "values": [e.value for e in est]}
 
 
-def score_run(run: Path, dataset: TrajectoryDataset, snapshots: Path | None = None) -> dict:
-    """``{method: {...}}`` for one run: the seeds' own errors and CPU-s, each way's scores of the
-    joined ensemble and its per-target intervals (and the behaviour check, see the module doc)."""
-    results = json.loads((run / "results.json").read_text())
+def score_run(spec, dataset: TrajectoryDataset, snapshots: Path | None = None) -> dict:
+    """``{method: {...}}`` for one setting (a folder, or ``DIR,DIR2`` whose seeds were run into
+    several): the seeds' own errors and CPU-s, each way's scores of the joined ensemble and its
+    per-target intervals (and the behaviour check, see the module doc)."""
+    first = folders(spec)[0]
+    results = json.loads((first / "results.json").read_text())
     c, names = results["config"], sorted(results["true_values"])
     truth = [results["true_values"][n]["value"] for n in names]
     targets = make_policies(names, c["env_id"], c["policy_dir"])
     out = {}
-    for kind, by_seed in results["training"].items():
+    for row in setting_rows(str(spec)):  # refuses a seed given twice, or folders of other settings
+        kind, seeds = row["method"], row["seeds"]
         if kind == "FQE":
             continue
-        seeds = sorted(by_seed, key=int)
         if len(seeds) < 2:
-            raise SystemExit(f"{run}: {kind} has one seed; an ensemble of seeds needs two or more")
+            raise SystemExit(f"{spec}: {kind} has one seed; an ensemble of seeds needs two or more")
         joined = PolicyConditionedWorldModel.from_members(
-            [PolicyConditionedWorldModel.load(run / f"seed{s}" / f"{kind.lower()}.pt") for s in seeds]).eval()
+            [PolicyConditionedWorldModel.load(folder / f"seed{s}" / f"{kind.lower()}.pt")
+             for folder, s in zip(row["folders"], seeds)]).eval()
         estimates = estimates_per_way(joined, targets, ways=WAYS, **_ope_kwargs(c, seeds[0], dataset))
         ways = {}
         for way, est in estimates.items():
@@ -88,17 +93,22 @@ def score_run(run: Path, dataset: TrajectoryDataset, snapshots: Path | None = No
                          "error_correlation": cal["member_error_correlation"],
                          "intervals": {n: [est[n].value, *est[n].interval()] for n in names}}
         behaviour = (behaviour_check(joined, dataset, c, int(seeds[0]), snapshots)
-                     if snapshots is not None and _shares_holdout(run) else None)
-        out[kind] = {"seeds": seeds, "updates": by_seed[seeds[0]]["updates"], "behaviour": behaviour,
-                     "cpu_s": [by_seed[s]["train_cpu_s"] for s in seeds],
-                     "seed_errors": results["summary"][kind]["absolute_error"]["per_seed"],
-                     "truth": dict(zip(names, truth)), "ways": ways}
-        print(f"{run.name} {kind}: {len(seeds)} seeds joined, OPE error "
+                     if snapshots is not None and _shares_holdout(first) else None)
+        out[kind] = {"seeds": seeds, "updates": row["updates"], "behaviour": behaviour, "cpu_s": row["cpu_s"],
+                     "seed_errors": row["error"], "truth": dict(zip(names, truth)), "ways": ways}
+        print(f"{label(spec)} {kind}: {len(seeds)} seeds joined, OPE error "
               + ", ".join(f"{w} {ways[w]['ope_error']:.3f}" for w in WAYS), flush=True)
     return out
 
 
-def report(runs: dict[Path, dict]) -> None:
+def saved_scores(spec) -> Path:
+    """Where a setting's scores are kept: its first folder's ``seed_ensemble.json``, or for a join a
+    file named by the other folders too, so a folder's own scores and its joins' do not mix."""
+    first, *rest = folders(spec)
+    return first / ("seed_ensemble.json" if not rest else f"seed_ensemble+{'+'.join(p.name for p in rest)}.json")
+
+
+def report(runs: dict[str, dict]) -> None:
     print("\n| run | method | seeds | updates | training CPU-s (sum) | seeds' own error | ensemble error "
           "(trajectory / mean) | Spearman | regret@1 | coverage | width / value range | members' error correlation "
           "| coverage of held-out behaviour episodes |")
@@ -110,14 +120,14 @@ def report(runs: dict[Path, dict]) -> None:
             def both(key, fmt=".3f", _w=w):
                 return " / ".join(f"{_w[way][key]:{fmt}}" for way in WAYS)
 
-            print(f"| {run.name} | {kind} | {len(s['seeds'])} | {s['updates']} | {sum(s['cpu_s']):.0f} "
+            print(f"| {label(run)} | {kind} | {len(s['seeds'])} | {s['updates']} | {sum(s['cpu_s']):.0f} "
                   f"| {cell(s['seed_errors'])} | {both('ope_error')} | {both('spearman', '.2f')} "
                   f"| {both('regret@1')} | {both('coverage', '.2f')} | {both('width', '.2f')} "
                   f"| {w['trajectory']['error_correlation']:.2f} "
                   f"| {'-' if not s.get('behaviour') else format(s['behaviour']['coverage'], '.2f')} |")
     for run, scored in runs.items():
         for kind, s in scored.items():
-            print(f"\n{run.name} {kind}, `mean`: each target's truth against the ensemble's value and 90% interval\n")
+            print(f"\n{label(run)} {kind}, `mean`: each target's truth against the ensemble's value and 90% interval\n")
             print("| target | true value | ensemble value | interval | inside |")
             print("|---|---|---|---|---|")
             for name, true in sorted(s["truth"].items(), key=lambda kv: kv[1]):
@@ -125,7 +135,7 @@ def report(runs: dict[Path, dict]) -> None:
                 print(f"| {name} | {true:.0f} | {value:.0f} | [{low:.0f}, {high:.0f}] | {'yes' if low <= true <= high else 'no'} |")
 
 
-def plot(runs: dict[Path, dict], path: Path) -> None:
+def plot(runs: dict[str, dict], path: Path) -> None:
     """Per run and method: the seeds' own errors (dots) beside the joined ensemble's, each way."""
     import matplotlib
 
@@ -144,7 +154,7 @@ def plot(runs: dict[Path, dict], path: Path) -> None:
                         label=f"ensemble of the seeds, {way}" if xi == 0 else None)
             axes[1].bar(xi + 0.2 * j - 0.1, s["ways"][way]["coverage"], 0.2, color=f"C{j}")
     axes[1].axhline(0.9, color="grey", ls="--", lw=1, label="nominal 90%")
-    labels = [f"{run.name} ({kind})" for run, kind in groups]
+    labels = [f"{label(run)} ({kind})" for run, kind in groups]
     for ax in axes:
         ax.set_xticks(x, labels, fontsize=8, rotation=30, ha="right")
     axes[0].set(ylabel="normalised abs. error", title="OPE error")
@@ -155,7 +165,8 @@ def plot(runs: dict[Path, dict], path: Path) -> None:
 
 
 def main():
-    parser = runs_parser(__doc__, "finished single-model benchmark --out folders")
+    parser = runs_parser(__doc__, "finished single-model benchmark --out folders (DIR,DIR2: one setting's "
+                                  "seeds run into several folders, joined into one ensemble)")
     parser.add_argument("--plot", type=Path, help="write the figure here")
     parser.add_argument("--behaviour-snapshots", type=Path, default=None, metavar="DIR",
                         help="a SAC replay run's actor snapshots: adds the held-out behaviour episodes' coverage")
@@ -163,9 +174,9 @@ def main():
     torch.set_num_threads(1)
     runs = {}
     for run, folder in zip(args.runs, data_folders(parser, args.runs, args.data)):
-        saved = run / "seed_ensemble.json"
+        saved = saved_scores(run)
         runs[run] = json.loads(saved.read_text()) if saved.is_file() else None
-        if runs[run] is None or (args.behaviour_snapshots and _shares_holdout(run)
+        if runs[run] is None or (args.behaviour_snapshots and _shares_holdout(folders(run)[0])
                                  and any(s.get("behaviour") is None for s in runs[run].values())):
             runs[run] = score_run(run, TrajectoryDataset.load(folder), args.behaviour_snapshots)
             saved.write_text(json.dumps(runs[run], indent=1))
