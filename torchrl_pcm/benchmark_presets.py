@@ -38,6 +38,10 @@ _HOPPER_ZOO_TARGETS = ("ppo", "a2c_best", "ppo+gauss=0.3", "ppo+eps=0.5", "sac+g
 _HALFCHEETAH_ZOO_TARGETS = ("ppo", "a2c_best", "ppo+gauss=0.3", "ppo+eps=0.5", "sac+gauss=0.2",
                             "sac+eps=0.3", "trpo+eps=0.5", "a2c+gauss=0.3")
 
+# the budgets the zoo and replay presets are measured at (docs/benchmarks.md): at
+# BenchmarkConfig's 600 updates the CPU-sized models are far from trained on this data
+_ZOO_UPDATES, _REPLAY_UPDATES = 4000, 8000
+
 #: name -> BenchmarkConfig settings; ``{zoo}`` in ``policy_dir`` is the shared zoo
 #: (``$TORCHRL_PCM_ZOO``, else ``../shared/zoo`` beside the repository).
 PRESETS: dict[str, dict] = {
@@ -58,34 +62,35 @@ PRESETS: dict[str, dict] = {
     "hopper-zoo": dict(
         env_id="Hopper-v5", policy_dir="{zoo}/Hopper-v5",
         behaviour=("a2c", "a2c+gauss=0.3", "sac", "sac+eps=0.5", "trpo", "trpo+gauss=0.6", "random"),
-        targets=_HOPPER_ZOO_TARGETS,
+        targets=_HOPPER_ZOO_TARGETS, max_updates=_ZOO_UPDATES,
     ),
     "halfcheetah-zoo": dict(
         env_id="HalfCheetah-v5", policy_dir="{zoo}/HalfCheetah-v5",
         behaviour=("trpo", "trpo+gauss=0.5", "a2c", "a2c+eps=0.4", "sac", "sac+gauss=0.6", "random"),
-        targets=_HALFCHEETAH_ZOO_TARGETS,
+        targets=_HALFCHEETAH_ZOO_TARGETS, max_updates=_ZOO_UPDATES,
     ),
     # data like D4RL's medium-replay: every rollout of one ARS training run (2560 Hopper episodes
     # of rising quality, about 410k transitions; HalfCheetah: every other iteration's 16
     # episodes, 320k transitions), about a minute of collection on one core each
     "hopper-replay": dict(
         env_id="Hopper-v5", policy_dir="{zoo}/Hopper-v5",
-        behaviour=("replay:ars,iterations=160",), targets=_HOPPER_ZOO_TARGETS,
+        behaviour=("replay:ars,iterations=160",), targets=_HOPPER_ZOO_TARGETS, max_updates=_REPLAY_UPDATES,
     ),
     "halfcheetah-replay": dict(
         env_id="HalfCheetah-v5", policy_dir="{zoo}/HalfCheetah-v5",
         behaviour=("replay:ars,iterations=40,record_every=2",), targets=_HALFCHEETAH_ZOO_TARGETS,
+        max_updates=_REPLAY_UPDATES,
     ),
     # D4RL's own recipe: a SAC run's replay buffer (150k transitions, 150 episodes; about 35
     # minutes on one core), whose later policies run faster than linear ARS policies get to
     "halfcheetah-sac-replay": dict(
         env_id="HalfCheetah-v5", policy_dir="{zoo}/HalfCheetah-v5",
-        behaviour=("replay:sac,steps=150000",), targets=_HALFCHEETAH_ZOO_TARGETS,
+        behaviour=("replay:sac,steps=150000",), targets=_HALFCHEETAH_ZOO_TARGETS, max_updates=_REPLAY_UPDATES,
     ),
     # the same recipe on a terminating task: the early, falling policies make many short episodes
     "hopper-sac-replay": dict(
         env_id="Hopper-v5", policy_dir="{zoo}/Hopper-v5",
-        behaviour=("replay:sac,steps=150000",), targets=_HOPPER_ZOO_TARGETS,
+        behaviour=("replay:sac,steps=150000",), targets=_HOPPER_ZOO_TARGETS, max_updates=_REPLAY_UPDATES,
     ),
 }
 
@@ -108,13 +113,17 @@ def preset(name: str, **overrides) -> BenchmarkConfig:
     :func:`~torchrl_pcm.data.replay_run.collect_training_run`). ``halfcheetah-sac-replay``: the
     same targets, with the replay buffer of a 150k-step SAC run (``replay:sac,...``, see
     :func:`~torchrl_pcm.data.sac_run.collect_sac_run`); ``hopper-sac-replay``: the same on
-    Hopper-v5, with the Hopper zoo targets.
+    Hopper-v5, with the Hopper zoo targets. The zoo presets train 4,000 updates per model, the
+    replay presets 8,000 (the budgets docs/benchmarks.md measures them at), the built-in ladders
+    :class:`~torchrl_pcm.benchmark.BenchmarkConfig`'s 600.
 
     Examples:
         >>> preset("hopper-builtin").targets[0]
         'builtin:hopper_ars_040'
         >>> preset("quickstart", max_updates=20).max_updates
         20
+        >>> preset("hopper-zoo").max_updates, preset("hopper-builtin").max_updates
+        (4000, 600)
     """
     from torchrl_pcm.benchmark_config import BenchmarkConfig  # which imports this module
 

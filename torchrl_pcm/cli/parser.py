@@ -193,7 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--true-value-episodes", type=_positive_int, default=None, help="simulator episodes per target")
     p.add_argument("--seeds", type=int, nargs="+", default=None, help="training/evaluation seeds")
     p.add_argument("--methods", nargs="+", choices=METHODS, default=None, help="methods to compare")
-    p.add_argument("--max-updates", type=_positive_int, default=None, help="training budget per model")
+    p.add_argument("--max-updates", type=_positive_int, default=None, help="training budget per model (default: the preset's; 600 without one)")
     p.add_argument("--max-time-s", type=float, default=None, help="wall-clock training budget per model")
     p.add_argument("--action-weight", type=float, default=None, help="PCM's lambda (0 disables the decoder loss)")
     p.add_argument("--embedding-size", type=_positive_int, default=None, help="size of z")
