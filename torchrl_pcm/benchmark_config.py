@@ -160,13 +160,14 @@ class BenchmarkConfig:
 
     def training_config(self, kind: str, seed: int) -> TrainingConfig:
         """The :class:`~torchrl_pcm.training.TrainingConfig` of one model (``kind`` ``"PCM"`` or
-        ``"PAM"``, which has no action term) trained with ``seed``."""
+        ``"PAM"``, which has no action term and no encoder warm-up) trained with ``seed``."""
         return TrainingConfig(
             bootstrap=self.bootstrap, selection_metric=self.selection_metric, holdout_split=self.holdout_split,
             holdout_fraction=self.holdout_fraction,
             batch_composition=self.batch_composition, lr_schedule=self.lr_schedule,
             rollout_steps=self.rollout_steps, rollout_stride=self.rollout_stride, rollout_encoder=self.rollout_encoder,
-            action_stride=self.action_stride, encoder_warmup=self.encoder_warmup, input_noise=self.input_noise,
+            action_stride=self.action_stride, input_noise=self.input_noise,
+            encoder_warmup=self.encoder_warmup if kind == "PCM" else 0,  # PAM has no encoder to warm up
             embedding_dropout=self.embedding_dropout,
             max_updates=self.max_updates, max_time_s=self.max_time_s, seed=seed,
             batch_episodes=self.batch_episodes, chunk_len=self.chunk_len, lr=self.lr,

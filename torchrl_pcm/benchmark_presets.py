@@ -40,7 +40,12 @@ _HALFCHEETAH_ZOO_TARGETS = ("ppo", "a2c_best", "ppo+gauss=0.3", "ppo+eps=0.5", "
 
 # the budgets the zoo and replay presets are measured at (docs/benchmarks.md): at
 # BenchmarkConfig's 600 updates the CPU-sized models are far from trained on this data
-_ZOO_UPDATES, _REPLAY_UPDATES = 4000, 8000
+_ZOO_UPDATES, _REPLAY_UPDATES = 6000, 8000
+# the zoo presets' PCM trains its dynamics alone for the first 60% of the updates (the encoder
+# warm-up): on both zoo datasets it reached a lower behaviour-policy holdout error than 4,000
+# updates without it at about the same CPU time (docs/benchmarks.md, "The encoder warm-up at
+# today's defaults"); PAM has no encoder and ignores it
+_ZOO_TRAINING = dict(max_updates=_ZOO_UPDATES, encoder_warmup=0.6)
 
 #: name -> BenchmarkConfig settings; ``{zoo}`` in ``policy_dir`` is the shared zoo
 #: (``$TORCHRL_PCM_ZOO``, else ``../shared/zoo`` beside the repository).
@@ -62,12 +67,12 @@ PRESETS: dict[str, dict] = {
     "hopper-zoo": dict(
         env_id="Hopper-v5", policy_dir="{zoo}/Hopper-v5",
         behaviour=("a2c", "a2c+gauss=0.3", "sac", "sac+eps=0.5", "trpo", "trpo+gauss=0.6", "random"),
-        targets=_HOPPER_ZOO_TARGETS, max_updates=_ZOO_UPDATES,
+        targets=_HOPPER_ZOO_TARGETS, **_ZOO_TRAINING,
     ),
     "halfcheetah-zoo": dict(
         env_id="HalfCheetah-v5", policy_dir="{zoo}/HalfCheetah-v5",
         behaviour=("trpo", "trpo+gauss=0.5", "a2c", "a2c+eps=0.4", "sac", "sac+gauss=0.6", "random"),
-        targets=_HALFCHEETAH_ZOO_TARGETS, max_updates=_ZOO_UPDATES,
+        targets=_HALFCHEETAH_ZOO_TARGETS, **_ZOO_TRAINING,
     ),
     # data like D4RL's medium-replay: every rollout of one ARS training run (2560 Hopper episodes
     # of rising quality, about 410k transitions; HalfCheetah: every other iteration's 16
@@ -113,9 +118,10 @@ def preset(name: str, **overrides) -> BenchmarkConfig:
     :func:`~torchrl_pcm.data.replay_run.collect_training_run`). ``halfcheetah-sac-replay``: the
     same targets, with the replay buffer of a 150k-step SAC run (``replay:sac,...``, see
     :func:`~torchrl_pcm.data.sac_run.collect_sac_run`); ``hopper-sac-replay``: the same on
-    Hopper-v5, with the Hopper zoo targets. The zoo presets train 4,000 updates per model, the
-    replay presets 8,000 (the budgets docs/benchmarks.md measures them at), the built-in ladders
-    :class:`~torchrl_pcm.benchmark.BenchmarkConfig`'s 600.
+    Hopper-v5, with the Hopper zoo targets. The zoo presets train 6,000 updates per model, a
+    PCM's first 60% of them with the encoder warm-up (``encoder_warmup=0.6``), the replay
+    presets 8,000 without it (the budgets docs/benchmarks.md measures them at), the built-in
+    ladders :class:`~torchrl_pcm.benchmark.BenchmarkConfig`'s 600.
 
     Examples:
         >>> preset("hopper-builtin").targets[0]
@@ -123,7 +129,10 @@ def preset(name: str, **overrides) -> BenchmarkConfig:
         >>> preset("quickstart", max_updates=20).max_updates
         20
         >>> preset("hopper-zoo").max_updates, preset("hopper-builtin").max_updates
-        (4000, 600)
+        (6000, 600)
+        >>> zoo = preset("halfcheetah-zoo")
+        >>> zoo.training_config("PCM", seed=0).warmup_updates, zoo.training_config("PAM", seed=0).warmup_updates
+        (3600, 0)
     """
     from torchrl_pcm.benchmark_config import BenchmarkConfig  # which imports this module
 

@@ -119,7 +119,8 @@ def _add_batch_args(p) -> None:
     p.add_argument("--encoder-warmup", type=_count_or_fraction, default=None, metavar="W",
                    help="PCM: train the dynamics alone, on the encoder's start embedding, for the first "
                         "updates, at about a PAM update's cost: a fraction of --max-updates (e.g. 0.6) or a "
-                        f"count (e.g. 600; 0: none; default {TrainingConfig.encoder_warmup})")
+                        f"count (e.g. 600; 0: none; default {TrainingConfig.encoder_warmup}, "
+                        "a benchmark preset's where it sets one: the zoo presets' 0.6)")
     p.add_argument("--input-noise", type=float, default=None, metavar="SIGMA",
                    help="train the dynamics on observations perturbed by Gaussian noise of SIGMA data stds, "
                         "scored against the real next observation, against compounding error "
