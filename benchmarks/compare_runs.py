@@ -33,6 +33,30 @@ def _fqe_budget(fits: list[dict], config: dict) -> str:
     return f"{fits[0]['steps']} steps, {'chosen ' if 'selection' in fits[0] else ''}{shown}"
 
 
+# config fields that say which seeds and methods a run ran and where its files went, not how a
+# model was trained or scored: the folders of one setting's seeds may differ in them
+_BOOKKEEPING = {"seeds", "methods", "out_dir", "reuse_dir", "progress", "training_logs"}
+# the fields of the data and its truth, which every method reads
+_DATA = {"env_id", "behaviour", "targets", "policy_dir", "episodes_per_policy", "max_steps", "data_seed",
+         "true_value_episodes", "gamma", "eval_max_steps"}
+# PCM-only fields: PAM has no encoder, decoder or action term
+_PCM_ONLY = {"action_weight", "encoder_warmup", "embedding_dropout", "rollout_encoder", "action_stride"}
+
+
+def settings(config: dict, kind: str) -> dict:
+    """The fields of a run's ``config`` that shape method ``kind``'s estimates: the seeds of one
+    setting must agree on them.
+
+    Examples:
+        >>> settings({"seeds": [0], "encoder_warmup": 0.6, "lr": 1e-3, "fqe_steps": 2500}, "PAM")
+        {'lr': 0.001}
+    """
+    if kind == "FQE":
+        return {k: v for k, v in config.items() if k in _DATA or k.startswith("fqe_")}
+    unread = _BOOKKEEPING | (_PCM_ONLY if kind == "PAM" else set())
+    return {k: v for k, v in config.items() if k not in unread and not k.startswith("fqe_")}
+
+
 def rows(run: Path) -> list[dict]:
     """One record per method of a run, each measure a list over seeds."""
     results = json.loads((run / "results.json").read_text())
@@ -48,6 +72,7 @@ def rows(run: Path) -> list[dict]:
         fqe = kind == "FQE"  # no model: fitted steps per target, no holdout, no imagined episodes
         out.append({
             "run": run.name, "method": kind, "targets": sorted(truth), "seeds": seeds, "folders": [run] * len(seeds),
+            "settings": settings(results["config"], kind),
             "updates": _fqe_budget([by_seed[s] for s in seeds], results["config"]) if fqe else by_seed[seeds[0]]["updates"],
             "cpu_s": [by_seed[s]["train_cpu_s"] for s in seeds], "wall_s": [by_seed[s]["train_s"] for s in seeds],
             "holdout": None if fqe else [by_seed[s]["holdout_mse"] for s in seeds],
@@ -74,6 +99,12 @@ def setting_rows(spec: str) -> list[dict]:
             if r["updates"] != first["updates"] or r["targets"] != first["targets"]:
                 raise SystemExit(f"{folder}: {r['method']} differs from {first['run']} in updates or targets: "
                                  "join only the seeds of one setting")
+            shared = r["settings"].keys() & first["settings"].keys()  # a field newer than one run is not compared
+            differ = sorted(k for k in shared if r["settings"][k] != first["settings"][k])
+            if differ:
+                raise SystemExit(f"{folder}: {r['method']} differs from {first['run']} in "
+                                 + ", ".join(f"{k} ({first['settings'][k]!r} there, {r['settings'][k]!r} here)"
+                                             for k in differ) + ": join only the seeds of one setting")
             if set(r["seeds"]) & set(first["seeds"]):
                 raise SystemExit(f"{folder}: {r['method']} seeds {sorted(set(r['seeds']) & set(first['seeds']))} "
                                  f"are in {first['run']} too: each seed once")
